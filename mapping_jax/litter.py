@@ -1,0 +1,51 @@
+"""Litter placement (paper, section 5 and Figure 10).
+
+Layers are counted from the deepest surface level of the map: layer 0 holds
+the cells at the minimum height, layer 1 those one level higher, and so on.
+A cell in layer n is litter with probability p_n (60%, 43%, 30%, 21%, 14%,
+10%, 7% for n = 0..6; 0 above). Items are placed from the deepest layer up
+until `litter_count` (63) are placed: inside the layer where the count is
+reached, the accepted cells are taken in uniformly random order.
+
+Too few cells. If the seven layers' draws accept fewer than `litter_count`
+cells (a flat or very small map), the remaining items go to the cells that
+were not accepted, again deepest layer first and uniformly at random within
+a layer. So every map gets exactly `litter_count` items whenever it has that
+many cells, and their depth prior is kept as far as the map allows.
+"""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+
+from mapping_jax.types import EnvParams
+
+
+def litter_layers(heights: chex.Array) -> chex.Array:
+    """(X, Y) int32 layer index of each cell: height minus the map's minimum height."""
+    return heights - jnp.min(heights)
+
+
+def place_litter(key: chex.PRNGKey, heights: chex.Array, params: EnvParams) -> chex.Array:
+    """Sample the ground-truth litter mask m for one map.
+
+    Args:
+      key: PRNG key.
+      heights: (X, Y) int32 seafloor heights.
+      params: uses `litter_count` and `litter_layer_probability`.
+    Returns:
+      (X, Y) bool mask with exactly `params.litter_count` True cells.
+    """
+    key_accept, key_order = jax.random.split(key)
+    layers = litter_layers(heights).reshape(-1)
+    probs = jnp.asarray(params.litter_layer_probability, jnp.float32)
+    p = jnp.where(layers < probs.shape[0], probs[jnp.clip(layers, 0, probs.shape[0] - 1)], 0.0)
+    accepted = jax.random.uniform(key_accept, layers.shape) < p
+    # Sort key: accepted cells first, then deepest layer first, random within a layer.
+    tie_break = jax.random.uniform(key_order, layers.shape)
+    order = layers.astype(jnp.float32) + tie_break + jnp.where(accepted, 0.0, 1e4)
+    _, chosen = jax.lax.top_k(-order, params.litter_count)
+    mask = jnp.zeros(layers.shape, bool).at[chosen].set(True)
+    return mask.reshape(heights.shape)
