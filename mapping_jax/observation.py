@@ -20,27 +20,36 @@ from __future__ import annotations
 import math
 
 import chex
-import jax
 import jax.numpy as jnp
 
-from mapping_jax.sensor import binary_entropy
 from mapping_jax.types import EnvParams, EnvState
 
 CHANNELS = ("height", "belief", "entropy", "position", "rotation")
 
 
 def observe(state: EnvState, params: EnvParams) -> chex.Array:
-    """(X + 2, Y + 2, 5) float32 observation of one env state."""
-    size_z = params.grid_shape[2]
-    height = 2.0 * state.heights.astype(jnp.float32) / (size_z - 1) - 1.0
-    belief = jnp.tanh(0.5 * state.belief)
-    entropy = 2.0 * binary_entropy(state.belief) / math.log(2.0) - 1.0
-    maps = jnp.pad(jnp.stack([height, belief, entropy], axis=-1), ((1, 1), (1, 1), (0, 0)))
+    """(X + 2, Y + 2, 5) float32 observation of one env state.
 
-    x, y, z = state.position[0], state.position[1], state.position[2]
-    altitude = 2.0 * z.astype(jnp.float32) / (size_z - 1) - 1.0
-    position = jnp.full(maps.shape[:2], -1.0, jnp.float32).at[x + 1, y + 1].set(altitude)
-    rotation = jax.lax.dynamic_update_slice(
-        jnp.zeros(maps.shape[:2], jnp.float32), state.rotation.astype(jnp.float32), (x, y)
-    )
-    return jnp.concatenate([maps, position[..., None], rotation[..., None]], axis=-1)
+    Built from elementwise operations only (no scatters), so XLA fuses it
+    into one loop per env; the position and rotation channels compare each
+    padded cell with the agent's cell instead of writing into it.
+    """
+    size_x, size_y, size_z = params.grid_shape
+    logodds = jnp.pad(state.belief, 1)
+    height = jnp.pad(2.0 * state.heights.astype(jnp.float32) / (size_z - 1) - 1.0, 1)
+    interior = jnp.pad(jnp.ones((size_x, size_y), bool), 1)
+    # Belief and entropy from t = exp(-|l|): b = 1 / (1 + exp(-l)), h(b) = log(1 + t) + |l| t / (1 + t).
+    t = jnp.exp(-jnp.abs(logodds))
+    belief = jnp.sign(logodds) * (1.0 - t) / (1.0 + t)  # 2b - 1 = tanh(l / 2)
+    entropy = jnp.where(interior, 2.0 * (jnp.log1p(t) + jnp.abs(logodds) * t / (1.0 + t)) / math.log(2.0) - 1.0, 0.0)
+
+    # dx, dy: offset of every padded cell from the agent's padded cell (x + 1, y + 1).
+    dx = jnp.arange(size_x + 2)[:, None] - (state.position[0] + 1)
+    dy = jnp.arange(size_y + 2)[None, :] - (state.position[1] + 1)
+    altitude = 2.0 * state.position[2].astype(jnp.float32) / (size_z - 1) - 1.0
+    position = jnp.where((dx == 0) & (dy == 0), altitude, -1.0)
+    rotation = jnp.zeros(dx.shape[:1] + dy.shape[1:], jnp.float32)
+    for i in range(3):
+        for j in range(3):
+            rotation = jnp.where((dx == i - 1) & (dy == j - 1), state.rotation[i, j].astype(jnp.float32), rotation)
+    return jnp.stack([height, belief, entropy, position, rotation], axis=-1)

@@ -50,10 +50,9 @@ def _legal(heights: np.ndarray, position: np.ndarray, params: EnvParams) -> bool
 
 
 def _entropy(logodds: float) -> float:
-    b = 1.0 / (1.0 + math.exp(-logodds))
-    if b <= 0.0 or b >= 1.0:
-        return 0.0
-    return -(b * math.log(b) + (1.0 - b) * math.log(1.0 - b))
+    """Eq. 10 in nats, written for |log-odds| so it never overflows."""
+    t = math.exp(-abs(logodds))  # = min(b, 1 - b) / max(b, 1 - b)
+    return math.log1p(t) + abs(logodds) * t / (1.0 + t)
 
 
 def reference_step(state: EnvState, action: int, noise: StepNoise, params: EnvParams):

@@ -15,8 +15,11 @@ is p + P_R . round(a . S[k, l] [0, 0, -1]): the voxel offsets of each ray are
 a fixed table, built once per `EnvParams` in float64. Consecutive samples in
 the same voxel test the same voxel, so the table keeps only the first sample
 of each run (its `a` is the distance at which the ray enters that voxel);
-the march is then a fixed-length `lax.scan` over that table and gives exactly
-the result of the plain fixed-step march (the NumPy reference checks this).
+the march is then a fixed-size vectorised search for the first seafloor
+voxel and gives exactly the result of the plain fixed-step march (the NumPy
+reference checks this). For the identity attitude the voxels are further
+grouped by map column, so a ray needs one height lookup per column it
+crosses rather than one per voxel (`ColumnTable`).
 
 The first sample in a seafloor voxel ends the ray. If the voxel above is
 seafloor too, the ray went into the side of a column and measures nothing
@@ -132,12 +135,74 @@ def ray_table(params: EnvParams) -> RayTable:
 
 
 @struct.dataclass
+class ColumnTable:
+    """The same rays grouped by map column, for the identity attitude (planar action sets).
+
+    All rays point downward, so inside one column a ray visits voxels at
+    z0, z0 - 1, ..., z0 - n + 1 (relative to the agent). The first seafloor
+    voxel of the column follows from one height lookup: the entry voxel if
+    z0 <= H (a top hit when z0 == H, else a side hit), otherwise the voxel at
+    z == H if the ray gets that low in this column.
+    """
+
+    offsets: chex.Array  # (R, C, 2) int32 (dx, dy) of the C columns a ray crosses, in order
+    top: chex.Array  # (R, C) int32 z offset of the first voxel in the column
+    depth: chex.Array  # (R, C) int32 number of voxels the ray visits in the column
+    start: chex.Array  # (R, C) int32 index of the column's first voxel in the RayTable row
+    valid: chex.Array  # (R, C) bool, False on padding entries
+
+
+@functools.lru_cache(maxsize=32)
+def _column_table_numpy(params: EnvParams) -> tuple[np.ndarray, ...]:
+    offsets, _, valid, _, _ = _ray_table_numpy(params)
+    rows = []
+    for ray, ok in zip(offsets, valid):
+        voxels = ray[ok]
+        new_column = np.ones(len(voxels), bool)
+        new_column[1:] = np.any(voxels[1:, :2] != voxels[:-1, :2], axis=1)
+        starts = np.flatnonzero(new_column)
+        depths = np.diff(np.append(starts, len(voxels)))
+        if np.any(np.diff(voxels[:, 2]) > 0):
+            raise ValueError("column marching needs downward rays; use a rotation-aware march")
+        rows.append([(voxels[i, 0], voxels[i, 1], voxels[i, 2], n, i) for i, n in zip(starts, depths)])
+    c = max(len(r) for r in rows)
+    table = np.zeros((len(rows), c, 5), np.int32)
+    column_valid = np.zeros((len(rows), c), bool)
+    for r, row in enumerate(rows):
+        table[r, : len(row)] = row
+        table[r, len(row) :] = row[-1]
+        column_valid[r, : len(row)] = True
+    return table[..., :2], table[..., 2], table[..., 3], table[..., 4], column_valid
+
+
+def column_table(params: EnvParams) -> ColumnTable:
+    """The column-grouped marching table of `params` (built once, cached)."""
+    return ColumnTable(*(jnp.asarray(x) for x in _column_table_numpy(params)))
+
+
+@struct.dataclass
 class RayHits:
-    cell: chex.Array  # (R, 2) int32 (i, j) of the measured cell (0 where not measured)
+    cell: chex.Array  # (R, 2) int32 (i, j) of the measured cell (meaningless where not measured)
     distance: chex.Array  # (R,) float32 distance d along the ray to the hit
     accuracy: chex.Array  # (R,) float32 c of the hit
     log_accuracy_ratio: chex.Array  # (R,) float32 logit(c) of the hit
     measured: chex.Array  # (R,) bool, the ray measured a surface cell
+
+
+def _first_event(event: chex.Array) -> tuple[chex.Array, chex.Array]:
+    """Index of the first True along the last axis, and whether there is one."""
+    return jnp.argmax(event, axis=-1), jnp.any(event, axis=-1)
+
+
+def _hits_from(table: RayTable, cell: chex.Array, voxel_index: chex.Array, measured: chex.Array) -> RayHits:
+    at_hit = lambda x: jnp.take_along_axis(x, voxel_index[:, None], axis=1)[:, 0]
+    return RayHits(
+        cell=cell,
+        distance=at_hit(table.distance),
+        accuracy=at_hit(table.accuracy),
+        log_accuracy_ratio=at_hit(table.log_accuracy_ratio),
+        measured=measured,
+    )
 
 
 def cast_rays(
@@ -148,48 +213,40 @@ def cast_rays(
     Args:
       heights: (X, Y) int32 seafloor heights.
       position: (3,) int32 agent voxel.
-      rotation: (3, 3) int32 attitude P_R, or None for the identity (planar action sets).
-      params: static configuration; `params.scan_unroll` sets the scan's unroll.
+      rotation: (3, 3) int32 attitude P_R, or None for the identity (planar action sets,
+        which march column by column: one height lookup per column instead of per voxel).
+      params: static configuration.
     Returns:
       RayHits with one entry per ray, rays ordered (k, l) row-major.
     """
-    table = ray_table(params)
-    offsets = table.offsets
-    if rotation is not None:
-        offsets = jnp.einsum("ij,rmj->rmi", rotation, offsets)
     size_x, size_y, size_z = params.grid_shape
-    n_rays, n_samples = table.valid.shape
-
-    def march(carry, sample):
-        done, cell, hit_index, measured = carry
-        index, offset, valid = sample
-        voxel = position[None, :] + offset  # (R, 3)
-        x, y, z = voxel[:, 0], voxel[:, 1], voxel[:, 2]
-        in_grid = (x >= 0) & (x < size_x) & (y >= 0) & (y < size_y) & (z >= 0) & (z < size_z)
+    table = ray_table(params)
+    if rotation is None:
+        columns = column_table(params)
+        x = position[0] + columns.offsets[..., 0]  # (R, C)
+        y = position[1] + columns.offsets[..., 1]
+        top = position[2] + columns.top
+        in_grid = (x >= 0) & (x < size_x) & (y >= 0) & (y < size_y)
         floor = heights[jnp.clip(x, 0, size_x - 1), jnp.clip(y, 0, size_y - 1)]
-        solid = in_grid & (z <= floor)
-        event = valid & ~done & (solid | ~in_grid)  # the ray ends here
-        surface = event & solid & (z == floor)  # ... and measures the top voxel of the column
-        cell = jnp.where(surface[:, None], voxel[:, :2], cell)
-        hit_index = jnp.where(surface, index, hit_index)
-        return (done | event, cell, hit_index, measured | surface), None
+        reaches_floor = top - columns.depth < floor  # lowest voxel visited is at top - depth + 1
+        event = columns.valid & (~in_grid | reaches_floor)  # the ray ends in this column
+        first, ended = _first_event(event)
+        at = lambda a: jnp.take_along_axis(a, first[:, None], axis=1)[:, 0]
+        top_hit, floor_hit = at(top), at(floor)
+        measured = ended & at(in_grid) & (top_hit >= floor_hit)  # entered from above or level with the top
+        voxel_index = at(columns.start) + jnp.maximum(top_hit - floor_hit, 0)
+        return _hits_from(table, jnp.stack([at(x), at(y)], axis=-1), voxel_index, measured)
 
-    init = (
-        jnp.zeros(n_rays, bool),
-        jnp.zeros((n_rays, 2), jnp.int32),
-        jnp.zeros(n_rays, jnp.int32),
-        jnp.zeros(n_rays, bool),
-    )
-    samples = (jnp.arange(n_samples, dtype=jnp.int32), jnp.swapaxes(offsets, 0, 1), table.valid.T)
-    (_, cell, hit_index, measured), _ = jax.lax.scan(march, init, samples, unroll=params.scan_unroll)
-    at_hit = lambda x: jnp.take_along_axis(x, hit_index[:, None], axis=1)[:, 0]
-    return RayHits(
-        cell=cell,
-        distance=at_hit(table.distance),
-        accuracy=at_hit(table.accuracy),
-        log_accuracy_ratio=at_hit(table.log_accuracy_ratio),
-        measured=measured,
-    )
+    offsets = jnp.einsum("ij,rmj->rmi", rotation, table.offsets)
+    voxel = position + offsets  # (R, M, 3)
+    x, y, z = voxel[..., 0], voxel[..., 1], voxel[..., 2]
+    in_grid = (x >= 0) & (x < size_x) & (y >= 0) & (y < size_y) & (z >= 0) & (z < size_z)
+    floor = heights[jnp.clip(x, 0, size_x - 1), jnp.clip(y, 0, size_y - 1)]
+    solid = in_grid & (z <= floor)
+    first, ended = _first_event(table.valid & (solid | ~in_grid))
+    at = lambda a: jnp.take_along_axis(a, first[:, None], axis=1)[:, 0]
+    measured = ended & at(solid) & (at(z) == at(floor))  # a side hit (voxel above solid) measures nothing
+    return _hits_from(table, jnp.stack([at(x), at(y)], axis=-1), first, measured)
 
 
 def measurement_logodds(hits: RayHits, litter: chex.Array, sensor_uniform: chex.Array) -> chex.Array:

@@ -74,7 +74,6 @@ class EnvParams:
     belief_threshold: float = 0.999  # b >= this: cell labelled litter (set L)
     entropy_threshold: float = 0.001  # h <= this (nats): cell discovered (set D)
     breaker_window: int = 22  # positions kept for the oscillation breaker (section 5.2)
-    scan_unroll: int | bool = True  # lax.scan unroll over ray samples (True = fully unrolled)
 
     def __post_init__(self) -> None:
         x, y, z = self.grid_shape

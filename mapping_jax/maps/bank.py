@@ -1,16 +1,52 @@
 """Map banks: a stack of height maps that `reset` draws from.
 
-A map source is any pytree with a `sample(key) -> MapDraw` method; `MapBank`
-(real or loaded maps, each used in its 8 dihedral orientations) is the usual
-one. The env never needs to know where the heights came from.
+A map source is any pytree with a `sample(key) -> MapDraw` method that is pure,
+jittable and vmappable over keys; `sample_map(key, source)` calls it. Sources:
+
+* `MapBank`: real or loaded maps, each used in its 8 dihedral orientations
+  (rotations and mirrors), as the paper augments its training set.
+* `mapping_jax.maps.generator.TerrainGenerator`: a fresh procedural map per key.
+
+The env never needs to know where the heights came from.
+
+Building banks (NumPy, outside jit): `default_bank(params)` uses the 110 real
+maps shipped in `mapping_jax/maps/data/seafloor_train.npz`; `load_bank(path,
+params)` reads your own files (see `mapping_jax.maps.loaders`); `split_bank`
+and `MapBank.subset` hold maps out for validation.
+
+Provenance of the shipped maps. They are derived from the public point clouds
+that accompany Rosynski & Busoniu, "A Simulator and First Reinforcement
+Learning Results for Underwater Mapping" (Sensors 2022; data statement:
+repository Mateus224/Mapping_Simulator, folder Env/xyz_env), which were made
+from lidar of the Salton Sea (Salton Sea Lidar Collection, OpenTopography) and
+from GAN heat maps trained on it. Each cloud N.xyz was voxelised at its integer
+coordinates and reduced to the surface height of each column (terrain = lowest
+voxel of the column, or the highest for the two clouds that are solid from a
+common floor, files 2 and 3); the header line was skipped. The file stores
+`height` uint8 [110, 119, 120] in source voxels (0 = lowest, holes filled with
+the nearest valid cell), `box` [110, 4] (the part of the frame each map
+covers: maps 2, 3 and 4 are about 98 x 99, the rest fill the frame), `ids`
+int32 [110] (the source file number N; 92 and the paper's validation maps are
+not included) and `duplicate_of` int32 [110] (-1, or the id of an earlier map
+that this one repeats: 43 = 42 and 54 = 53 exactly, 93 matches 15 in 97% of
+cells). `mapping_jax/maps/data/build_seafloor_train.py` rebuilds it.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib.resources
+from pathlib import Path
+
 import chex
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
+
+N_DIHEDRAL = 8
+SHAPE_PRESERVING_DIHEDRAL = (0, 2, 5, 7)  # identity, half turn and the two axis mirrors
+SHIPPED_MAPS = "seafloor_train.npz"
 
 
 @struct.dataclass
@@ -24,35 +60,182 @@ def dihedral(heights: chex.Array, k: chex.Array) -> chex.Array:
     """Apply dihedral transform k in 0..7 to a square (X, X) map.
 
     k = r + 4 * f: rotate by r quarter turns (np.rot90 sense), then transpose if f = 1.
-    k = 0 is the identity. Works under jit with a traced k.
+    k = 0 is the identity; the 8 transforms are the symmetries of the square and
+    composing two of them gives another. Works under jit with a traced k.
+
+    A non-square (X, Y) map keeps its shape only under k in (0, 2, 5, 7)
+    (identity, half turn, mirror of the second axis, mirror of the first); for
+    such maps k must be one of those (a traced k outside them is mapped to 0).
     """
-    rotations = [lambda h, r=r: jnp.rot90(h, r) for r in range(4)]
-    rotated = jax.lax.switch(k % 4, rotations, heights)
-    return jnp.where(k >= 4, rotated.T, rotated)
+    n_x, n_y = heights.shape[-2:]
+    if n_x == n_y:
+        rotations = [lambda h, r=r: jnp.rot90(h, r) for r in range(4)]
+        rotated = jax.lax.switch(k % 4, rotations, heights)
+        return jnp.where(k >= 4, rotated.T, rotated)
+    if isinstance(k, (int, np.integer)) and k not in SHAPE_PRESERVING_DIHEDRAL:
+        raise ValueError(f"dihedral transform {k} turns a non-square {heights.shape} map; use one of {SHAPE_PRESERVING_DIHEDRAL}")
+    transforms = [
+        lambda h: h,
+        lambda h: jnp.rot90(h, 2),
+        lambda h: h[:, ::-1],  # k = 5: rot90(h, 1).T reverses the second axis
+        lambda h: h[::-1, :],  # k = 7: rot90(h, 3).T reverses the first axis
+    ]
+    branch = jnp.select([k == 2, k == 5, k == 7], [1, 2, 3], 0)
+    return jax.lax.switch(branch, transforms, heights)
+
+
+def augmentations(shape: tuple[int, int]) -> tuple[int, ...]:
+    """The dihedral transforms that keep an (X, Y) map's shape: all 8 if square, else 4."""
+    return tuple(range(N_DIHEDRAL)) if shape[0] == shape[1] else SHAPE_PRESERVING_DIHEDRAL
 
 
 @struct.dataclass
 class MapBank:
-    heights: chex.Array  # (N, X, Y) int32 in the env's height range
-    augment: bool = struct.field(pytree_node=False, default=True)  # draw one of 8 orientations
+    """N height maps of one shape; a map source drawing a map and an orientation per key.
+
+    heights: (N, X, Y) int32 in the env's height range.
+    ids: (N,) int32 identifier of each map in its source (file number for the
+      shipped maps, load position otherwise); `MapDraw.map_id` is the index in
+      this bank, `ids[map_id]` says which source map it was.
+    augment: draw one of the dihedral orientations (8 if square) per sample.
+    """
+
+    heights: chex.Array
+    ids: chex.Array | None = None
+    augment: bool = struct.field(pytree_node=False, default=True)
+
+    def __post_init__(self) -> None:
+        if self.ids is None:
+            object.__setattr__(self, "ids", jnp.arange(self.heights.shape[0], dtype=jnp.int32))
 
     @property
     def size(self) -> int:
         return self.heights.shape[0]
 
+    @property
+    def map_shape(self) -> tuple[int, int]:
+        return tuple(self.heights.shape[1:])
+
     def sample(self, key: chex.PRNGKey) -> MapDraw:
-        """Uniform map index and (if augment and square) a uniform dihedral transform."""
+        """Uniform map index and (if augment) a uniform shape-preserving dihedral transform."""
         key_map, key_aug = jax.random.split(key)
         map_id = jax.random.randint(key_map, (), 0, self.size)
-        n_aug = 8 if (self.augment and self.heights.shape[1] == self.heights.shape[2]) else 1
-        aug = jax.random.randint(key_aug, (), 0, n_aug)
+        choices = augmentations(self.map_shape) if self.augment else (0,)
+        aug = jnp.asarray(choices, jnp.int32)[jax.random.randint(key_aug, (), 0, len(choices))]
         return self.get(map_id, aug)
 
     def get(self, map_id: chex.Array, augmentation: chex.Array = 0) -> MapDraw:
         """The map with index `map_id` in orientation `augmentation` (deterministic)."""
         map_id = jnp.asarray(map_id, jnp.int32)
         augmentation = jnp.asarray(augmentation, jnp.int32)
-        h = self.heights[map_id]
-        if self.heights.shape[1] == self.heights.shape[2]:
-            h = dihedral(h, augmentation)
+        h = dihedral(self.heights[map_id], augmentation)
         return MapDraw(heights=h.astype(jnp.int32), map_id=map_id, augmentation=augmentation)
+
+    def subset(self, indices) -> "MapBank":
+        """A bank of the maps at `indices` (a sequence of ints, in that order), ids kept."""
+        indices = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if indices.size == 0:
+            raise ValueError("subset needs at least one map index")
+        if indices.min() < -self.size or indices.max() >= self.size:
+            raise ValueError(f"subset indices must be in 0..{self.size - 1}, got {indices.min()}..{indices.max()}")
+        return MapBank(heights=self.heights[indices], ids=self.ids[indices], augment=self.augment)
+
+
+def sample_map(key: chex.PRNGKey, source) -> MapDraw:
+    """Draw one map from any map source (`MapBank`, `TerrainGenerator`, ...): `source.sample(key)`."""
+    return source.sample(key)
+
+
+def split_bank(bank: MapBank, n_val: int, key: chex.PRNGKey | None = None) -> tuple[MapBank, MapBank]:
+    """Split a bank into (train, validation) with `n_val` held-out maps.
+
+    Without a key the validation maps are the last `n_val` (deterministic);
+    with a key they are a uniformly random choice. Train keeps the rest, in order.
+    """
+    if not 0 < n_val < bank.size:
+        raise ValueError(f"n_val must be in 1..{bank.size - 1} for a bank of {bank.size} maps, got {n_val}")
+    if key is None:
+        order = np.arange(bank.size)
+    else:
+        order = np.asarray(jax.random.permutation(key, bank.size))
+    val = np.sort(order[bank.size - n_val :])
+    train = np.sort(order[: bank.size - n_val])
+    return bank.subset(train), bank.subset(val)
+
+
+# ---------------------------------------------------------------------------
+# Building banks from data (NumPy, outside jit)
+# ---------------------------------------------------------------------------
+
+
+def _levels_for(params, levels: tuple[int, int] | None) -> tuple[int, int]:
+    lo, hi = (int(v) for v in (levels if levels is not None else params.height_range))
+    z = params.grid_shape[2]
+    if not 0 <= lo < hi <= z - 1:
+        raise ValueError(f"levels must satisfy 0 <= lo < hi <= Z - 1 = {z - 1}, got {(lo, hi)}")
+    return lo, hi
+
+
+def shipped_maps() -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """The shipped real maps at native resolution, cropped to their data.
+
+    Returns (maps, ids, duplicate_of): a list of 110 uint8 (H, W) height maps
+    in source voxels (mostly 119 x 120), their source file numbers, and -1 or
+    the id of the earlier map each one repeats.
+    """
+    resource = importlib.resources.files("mapping_jax.maps") / "data" / SHIPPED_MAPS
+    with resource.open("rb") as handle, np.load(handle) as archive:
+        heights, boxes = archive["height"], archive["box"]
+        ids, duplicate_of = archive["ids"], archive["duplicate_of"]
+    maps = [h[x0:x1, y0:y1] for h, (x0, x1, y0, y1) in zip(heights, boxes)]
+    return maps, ids, duplicate_of
+
+
+@functools.lru_cache(maxsize=16)
+def _shipped_prepared(shape: tuple[int, int], levels: tuple[int, int], drop_duplicates: bool):
+    from mapping_jax.maps.transform import prepare_map
+
+    maps, ids, duplicate_of = shipped_maps()
+    keep = [n for n in range(len(maps)) if not (drop_duplicates and duplicate_of[n] >= 0)]
+    prepared = np.stack([prepare_map(maps[n], shape, levels) for n in keep])
+    prepared.setflags(write=False)
+    return prepared, ids[keep].astype(np.int32)
+
+
+def default_bank(params, levels: tuple[int, int] | None = None, augment: bool = True, drop_duplicates: bool = False) -> MapBank:
+    """The shipped real maps resized to params' X x Y and quantised to `levels`.
+
+    Args:
+      params: an `EnvParams` (uses `grid_shape` and `height_range`).
+      levels: (lo, hi) heights; default `params.height_range`. Each map's
+        minimum becomes lo and its maximum hi.
+      augment: draw the 8 dihedral orientations in `sample`.
+      drop_duplicates: leave out maps 43, 54 and 93, which repeat earlier ones
+        (107 maps instead of 110), so a train/validation split cannot leak.
+    Returns:
+      MapBank with heights (N, X, Y) int32 and ids = source file numbers.
+    """
+    n_x, n_y, _ = params.grid_shape
+    heights, ids = _shipped_prepared((n_x, n_y), _levels_for(params, levels), drop_duplicates)
+    return MapBank(heights=jnp.asarray(heights), ids=jnp.asarray(ids), augment=augment)
+
+
+def load_bank(path: str | Path, params, levels: tuple[int, int] | None = None, augment: bool = True, **load_options) -> MapBank:
+    """Maps from a file or a folder (its map files in sorted name order) as a bank.
+
+    Every map is resized to params' X x Y (area average) and quantised to
+    `levels` (default `params.height_range`). `load_options` (e.g. `voxels`,
+    `missing`) go to `mapping_jax.maps.loaders.load_heights`. ids are load positions.
+    """
+    from mapping_jax.maps.loaders import MapFormatError, load_maps
+    from mapping_jax.maps.transform import prepare_map
+
+    n_x, n_y, _ = params.grid_shape
+    lo_hi = _levels_for(params, levels)
+    prepared = []
+    for name, heights in load_maps(path, **load_options):
+        try:
+            prepared.append(prepare_map(heights, (n_x, n_y), lo_hi))
+        except ValueError as error:
+            raise MapFormatError(name, f"cannot resize to {(n_x, n_y)} and quantise to {lo_hi}: {error}") from None
+    return MapBank(heights=jnp.asarray(np.stack(prepared)), augment=augment)
