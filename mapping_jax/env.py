@@ -99,11 +99,11 @@ def legal_action_mask(state: EnvState, params: EnvParams) -> chex.Array:
 
 
 def draw_noise(key: chex.PRNGKey, params: EnvParams) -> StepNoise:
-    """All random draws of one step (see `StepNoise`)."""
-    key_sensor, key_fallback = jax.random.split(key)
+    """All random draws of one step (see `StepNoise`), from one call to the generator."""
+    uniform = jax.random.uniform(key, (params.n_rays + 1,))
     return StepNoise(
-        sensor_uniform=jax.random.uniform(key_sensor, (params.n_beams, params.rays_per_beam)),
-        fallback_uniform=jax.random.uniform(key_fallback, ()),
+        sensor_uniform=uniform[:-1].reshape(params.n_beams, params.rays_per_beam),
+        fallback_uniform=uniform[-1],
     )
 
 
@@ -119,11 +119,16 @@ def pick_legal(legal: chex.Array, uniform: chex.Array) -> chex.Array:
     return jnp.where(n_legal > 0, jnp.argmax(candidates), -1).astype(jnp.int32)
 
 
-def first_occurrence(cells: chex.Array, valid: chex.Array) -> chex.Array:
-    """(R,) bool: ray r is valid and no earlier valid ray hit the same cell. cells: (R,) int32."""
-    same = (cells[:, None] == cells[None, :]) & valid[None, :]
-    earlier = jnp.tril(jnp.ones_like(same), k=-1)
-    return valid & ~jnp.any(same & earlier, axis=1)
+def first_occurrence(cells: chex.Array, valid: chex.Array, n_cells: int) -> chex.Array:
+    """(R,) bool: ray r is valid and no earlier valid ray hit the same cell.
+
+    cells: (R,) int32 flat cell index in 0..n_cells-1 (ignored where not valid).
+    Each cell keeps the smallest ray index that hit it (a scatter-min over R rays).
+    """
+    ray = jnp.arange(cells.shape[0], dtype=jnp.int32)
+    cells = jnp.where(valid, cells, n_cells)
+    owner = jnp.full(n_cells + 1, cells.shape[0], jnp.int32).at[cells].min(ray)
+    return valid & (owner[cells] == ray)
 
 
 def step_with_noise(
@@ -160,7 +165,7 @@ def step_with_noise(
     new_flat_belief = flat_belief.at[cells].add(increment, mode="drop")
 
     # Counts and rewards, evaluated once per distinct hit cell.
-    first = first_occurrence(cells, measured)
+    first = first_occurrence(cells, measured, size_x * size_y)
     gather = lambda grid: grid.reshape(-1).at[cells].get(mode="fill", fill_value=0)
     old_l, new_l = gather(state.belief), new_flat_belief.at[cells].get(mode="fill", fill_value=0.0)
     litter_threshold = jnp.float32(params.litter_logodds)

@@ -328,3 +328,9 @@ def test_jax_step_equals_numpy_reference(params):
         assert (bool(got_terminated), bool(got_truncated)) == (terminated, truncated)
         if terminated:
             _, state = reset(jax.random.key(100 + i), params, bank)
+
+
+def test_first_occurrence_marks_one_ray_per_cell():
+    cells = jnp.array([5, 3, 5, 7, 3, 9], jnp.int32)
+    valid = jnp.array([False, True, True, True, True, True])
+    np.testing.assert_array_equal(env.first_occurrence(cells, valid, 10), [0, 1, 1, 1, 0, 1])

@@ -202,7 +202,7 @@ def _shipped_prepared(shape: tuple[int, int], levels: tuple[int, int], drop_dupl
     return prepared, ids[keep].astype(np.int32)
 
 
-def default_bank(params, levels: tuple[int, int] | None = None, augment: bool = True, drop_duplicates: bool = False) -> MapBank:
+def default_bank(params, levels: tuple[int, int] | None = None, augment: bool = True, drop_duplicates: bool = True) -> MapBank:
     """The shipped real maps resized to params' X x Y and quantised to `levels`.
 
     Args:
@@ -210,8 +210,8 @@ def default_bank(params, levels: tuple[int, int] | None = None, augment: bool = 
       levels: (lo, hi) heights; default `params.height_range`. Each map's
         minimum becomes lo and its maximum hi.
       augment: draw the 8 dihedral orientations in `sample`.
-      drop_duplicates: leave out maps 43, 54 and 93, which repeat earlier ones
-        (107 maps instead of 110), so a train/validation split cannot leak.
+      drop_duplicates: leave out maps 43, 54 and 93, which repeat maps 42, 53 and 15
+        (107 maps instead of 110), so a train/validation split cannot leak. On by default.
     Returns:
       MapBank with heights (N, X, Y) int32 and ids = source file numbers.
     """
