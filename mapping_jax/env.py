@@ -137,16 +137,17 @@ def step_with_noise(
     """`step` with its random draws given: a deterministic function of its inputs."""
     action = jnp.asarray(action, jnp.int32)
     legal = legal_action_mask(state, params)
-    requested_legal = legal[action]
+    in_range = (action >= 0) & (action < params.n_actions)  # jit cannot raise: out of range counts as illegal
+    requested_legal = in_range & legal[jnp.clip(action, 0, params.n_actions - 1)]
     if params.collision_mode == "forbid":
         fallback = pick_legal(legal, noise.fallback_uniform)
         taken = jnp.where(requested_legal, action, fallback)
         moves = taken >= 0
-        taken = jnp.where(moves, taken, action)
+        taken = jnp.where(moves, taken, jnp.clip(action, 0, params.n_actions - 1))
         terminated = jnp.zeros((), bool)
         penalty = jnp.zeros((), jnp.float32)
     else:
-        taken = action
+        taken = jnp.clip(action, 0, params.n_actions - 1)
         moves = requested_legal
         terminated = ~requested_legal
         penalty = jnp.where(requested_legal, 0.0, params.collision_penalty).astype(jnp.float32)
@@ -223,7 +224,8 @@ def step(
 
     `info` holds scalars: litter_found (true positives, b >= 0.999 and litter),
     false_positives, entropy (sum over cells, nats), discovered (|D|),
-    labelled (|L|), collision (the requested action was illegal),
+    labelled (|L|), collision (the requested action was illegal; an action
+    outside 0..n_actions-1 counts as illegal, since a jitted step cannot raise),
     action_requested, action_taken, reward_litter, reward_entropy.
     """
     return step_with_noise(state, action, draw_noise(key, params), params)

@@ -446,3 +446,15 @@ def test_cli_preview_writes_png(tmp_path):
         pixels = np.asarray(image.convert("RGB")).astype(int)
     # Litter is drawn in pure red on top of the height colours.
     assert np.any((pixels[..., 0] > 200) & (pixels[..., 1] < 60) & (pixels[..., 2] < 60))
+
+
+def test_bank_validation_names_the_problem():
+    params = EnvParams.large()
+    good = default_bank(params)
+    assert good.validate(params) is good
+    with pytest.raises(ValueError, match="env grid"):
+        good.validate(EnvParams.small())
+    with pytest.raises(ValueError, match="flight"):
+        MapBank(heights=good.heights.at[0, 0, 0].set(14)).validate(params)
+    with pytest.raises(ValueError, match="integers"):
+        MapBank(heights=good.heights.astype(jnp.float32)).validate(params)

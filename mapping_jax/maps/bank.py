@@ -112,6 +112,30 @@ class MapBank:
     def size(self) -> int:
         return self.heights.shape[0]
 
+    def validate(self, params) -> "MapBank":
+        """Raise a ValueError naming the problem if these maps cannot be used with `params`.
+
+        Checks the map shape against `params.grid_shape`, that every height is
+        an integer in 0..altitude-1 (the agent flies above every column), and
+        that the bank is not empty. Returns the bank, so it can be chained.
+        Heights below `params.height_range` are allowed but cannot be seen from
+        the flight altitude (the straight-down ray ends above them).
+        """
+        heights = np.asarray(self.heights)
+        if heights.ndim != 3 or heights.shape[0] == 0:
+            raise ValueError(f"map bank must hold heights of shape (N >= 1, X, Y), got {heights.shape}")
+        if heights.shape[1:] != tuple(params.grid_shape[:2]):
+            raise ValueError(f"maps are {heights.shape[1:]} but the env grid is {params.grid_shape[:2]}; resize them")
+        if not np.issubdtype(heights.dtype, np.integer):
+            raise ValueError(f"map heights must be integers, got {heights.dtype}; quantise them first")
+        low, high = int(heights.min()), int(heights.max())
+        if low < 0 or high >= params.altitude:
+            raise ValueError(
+                f"map heights span {low}..{high} but must lie in 0..{params.altitude - 1} (below the flight "
+                f"altitude {params.altitude}); quantise to params.height_range = {params.height_range}"
+            )
+        return self
+
     @property
     def map_shape(self) -> tuple[int, int]:
         return tuple(self.heights.shape[1:])
