@@ -1,0 +1,1 @@
+"""Runnable scripts: evaluation, training, benchmarks (python -m experiments.NAME)."""

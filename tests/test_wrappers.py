@@ -1,0 +1,100 @@
+"""Gymnasium wrappers: check_env, registration, and equality with the functional API."""
+
+from __future__ import annotations
+
+import gymnasium
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import AutoresetMode
+
+import mapping_jax.wrappers as wrappers  # registers the id
+from mapping_jax.env import reset, step
+from mapping_jax.maps import MapBank
+from mapping_jax.types import EnvParams
+
+OPTIONS = dict(preset="large", grid_shape=(10, 10, 24), n_beams=5, litter_count=10, max_steps=6)
+
+
+@pytest.fixture(scope="module")
+def maps() -> MapBank:
+    return MapBank(jnp.asarray(np.random.default_rng(0).integers(3, 14, (4, 10, 10))))
+
+
+def test_check_env_passes(maps):
+    env = wrappers.UnderwaterMappingEnv(maps=maps, render_mode="rgb_array", **OPTIONS)
+    check_env(env, skip_render_check=False)
+    assert env.observation_space.shape == env.params.obs_shape == (12, 12, 5)
+    assert env.observation_space.dtype == np.float32
+    assert env.action_space.n == 8
+
+
+def test_make_with_presets():
+    env = gymnasium.make(wrappers.ENV_ID, preset="small")
+    assert env.unwrapped.params == EnvParams.small()
+    assert env.action_space.n == 4 and env.observation_space.shape == (29, 29, 5)
+    obs, _ = env.reset(seed=0)
+    assert env.observation_space.contains(obs)
+    assert gymnasium.make(wrappers.ENV_ID).unwrapped.params == EnvParams.large()
+
+
+def test_rollout_matches_functional_api(maps):
+    env = wrappers.UnderwaterMappingEnv(maps=maps, **OPTIONS)
+    params = env.params
+    # The functional API, jitted as a user would run it (eager op-by-op execution
+    # rounds the height channel differently in the last bit).
+    reset_fn = jax.jit(lambda k: reset(k, params, maps))
+    step_fn = jax.jit(lambda k, s, a: step(k, s, a, params))
+    rng = np.random.default_rng(0)
+    seed = 7
+    obs, _ = env.reset(seed=seed)
+    key = jax.random.PRNGKey(seed)
+    key, sub = jax.random.split(key)
+    ref_obs, state = reset_fn(sub)
+    np.testing.assert_array_equal(obs, np.asarray(ref_obs))
+    for t in range(10):  # crosses one truncation at max_steps = 6, then reset() continues the chain
+        action = int(rng.integers(params.n_actions))
+        obs, reward, terminated, truncated, info = env.step(action)
+        key, sub = jax.random.split(key)
+        ref_obs, state, ref_reward, ref_term, ref_trunc, ref_info = step_fn(sub, state, action)
+        np.testing.assert_array_equal(obs, np.asarray(ref_obs))
+        assert reward == float(ref_reward)
+        assert (terminated, truncated) == (bool(ref_term), bool(ref_trunc))
+        assert info["litter_found"] == int(ref_info["litter_found"])
+        if terminated or truncated:
+            assert t == params.max_steps - 1
+            obs, _ = env.reset()
+            key, sub = jax.random.split(key)
+            ref_obs, state = reset_fn(sub)
+            np.testing.assert_array_equal(obs, np.asarray(ref_obs))
+
+
+def test_vector_env_equals_single_envs_with_same_step_autoreset(maps):
+    num_envs, seed = 3, 5
+    envs = gymnasium.make_vec(wrappers.ENV_ID, num_envs=num_envs, vectorization_mode="vector_entry_point",
+                              maps=maps, **OPTIONS)
+    assert envs.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+    assert envs.single_observation_space.shape == (12, 12, 5)
+    singles = [wrappers.UnderwaterMappingEnv(maps=maps, **OPTIONS) for _ in range(num_envs)]
+    obs, _ = envs.reset(seed=seed)
+    single_obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]
+    np.testing.assert_array_equal(obs, np.stack(single_obs))
+    rng = np.random.default_rng(1)
+    resets = 0
+    for _ in range(9):
+        actions = rng.integers(8, size=num_envs)
+        obs, rewards, terminated, truncated, info = envs.step(actions)
+        assert envs.observation_space.contains(obs)
+        for i, env in enumerate(singles):
+            o, r, term, trunc, _ = env.step(int(actions[i]))
+            assert rewards[i] == pytest.approx(r) and terminated[i] == term and truncated[i] == trunc
+            if term or trunc:
+                resets += 1
+                assert info["_final_obs"][i]
+                np.testing.assert_array_equal(info["final_obs"][i], o)  # last obs of the finished episode
+                o, _ = env.reset()  # SAME_STEP: the vector env already returns the new episode's obs
+            np.testing.assert_array_equal(obs[i], o)
+    assert resets == num_envs  # every env truncated once at step 6
+    envs.close()
