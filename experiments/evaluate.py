@@ -50,7 +50,7 @@ import numpy as np
 from agents.policies import BUILTIN, LAWN_MOWER_START, Policy, builtin_policy, with_breaker
 from mapping_jax import env
 from mapping_jax.litter import place_litter
-from mapping_jax.maps import MapBank, default_bank, load_bank, split_bank
+from mapping_jax.maps import MapBank, default_bank, load_bank, shipped_split
 from mapping_jax.observation import observe
 from mapping_jax.types import EnvParams
 
@@ -376,9 +376,7 @@ def load_agent(spec: str, params: EnvParams, breaker: bool | None = None) -> Pol
 
     Args:
       spec: "lawnmower", "random", "greedy" (optionally "+breaker"), or the path
-        of a trained run directory, loaded lazily through
-        `agents.learner_policy_from_checkpoint(path) -> Policy | (Policy, EnvParams)`
-        (looked up in `agents`, then in `agents.train`).
+        of a trained run directory, loaded with `agents.train.policy_from_run`.
       params: the env the policy will act in (a checkpoint must match its grid and actions).
       breaker: wrap with the oscillation breaker; None = the paper's protocol
         (on for trained agents, section 5.2; off for the built-in policies).
@@ -393,50 +391,24 @@ def load_agent(spec: str, params: EnvParams, breaker: bool | None = None) -> Pol
         )
     if not path.is_dir():
         raise ValueError(f"agent {spec!r} is a file; a trained agent is given by its run directory")
-    try:
-        from agents import learner_policy_from_checkpoint
-    except ImportError:
-        try:  # `agents/__init__.py` imports nothing; the learner lives in agents.train
-            from agents.train import learner_policy_from_checkpoint
-        except ImportError as error:
-            raise ImportError(
-                f"cannot load the trained agent in {spec!r}: agents.learner_policy_from_checkpoint(path) "
-                f"is not available ({error})"
-            ) from error
-    loaded = learner_policy_from_checkpoint(path)
-    policy, run_params = (loaded, None) if isinstance(loaded, Policy) else loaded
-    if run_params is not None:
-        for field in ("grid_shape", "action_set", "ray_accuracy", "n_beams"):
-            if getattr(run_params, field) != getattr(params, field):
-                raise ValueError(
-                    f"the agent in {spec!r} was trained with {field}={getattr(run_params, field)!r}, "
-                    f"the evaluation env has {getattr(params, field)!r} (choose the matching --preset)"
-                )
+    from agents.train import policy_from_run
+
+    policy, run_params = policy_from_run(path)
+    for field in ("grid_shape", "action_set", "ray_accuracy", "n_beams"):
+        if getattr(run_params, field) != getattr(params, field):
+            raise ValueError(
+                f"the agent in {spec!r} was trained with {field}={getattr(run_params, field)!r}, "
+                f"the evaluation env has {getattr(params, field)!r} (choose the matching --preset)"
+            )
     policy = policy._replace(name=path.name if policy.name == "policy" else policy.name)
     return with_breaker(policy) if (breaker is None or breaker) else policy
-
-
-VALIDATION_MAPS = 40  # section 5: 40 held-out validation maps
-
-
-def shipped_split(params: EnvParams) -> tuple[MapBank, MapBank]:
-    """(train, validation) banks of the shipped real maps, the split every agent shares.
-
-    The 3 maps that repeat earlier ones are dropped (107 left), so no validation
-    map has a twin in training; validation = the last 40 (deterministic,
-    `mapping_jax.maps.split_bank` without a key); train = the other 67, with
-    the 8 dihedral augmentations. Trainers should draw from `shipped_split(params)[0]`.
-    """
-    bank = default_bank(params, drop_duplicates=True, augment=True)
-    train, validation = split_bank(bank, n_val=VALIDATION_MAPS)
-    return train, dataclasses.replace(validation, augment=False)
 
 
 def resolve_maps(spec: str, params: EnvParams) -> MapBank:
     """The evaluation maps of `--maps`.
 
     "validation": the held-out split of the shipped real maps (`shipped_split`);
-    "train": its training part; "all": all 110 shipped maps;
+    "train": its training part; "all": the 107 distinct shipped maps;
     otherwise a map file or a folder of map files (.xyz, images, .npy/.npz),
     loaded in sorted order by `mapping_jax.maps.load_bank`.
     """

@@ -8,7 +8,7 @@ orientations (`dihedral`). `TerrainGenerator` is a procedural source that
 makes a new map per key inside jit. Any source works with `sample_map(key, source)`.
 
     bank = default_bank(EnvParams.large())          # 110 shipped real maps
-    train, val = split_bank(bank, n_val=40)         # held-out validation maps
+    train, val = shipped_split(params)              # the shared split: 67 train, 40 held out
     draw = sample_map(key, train)                   # MapDraw(heights, map_id, augmentation)
     gen = TerrainGenerator.from_params(EnvParams.large())
 
@@ -26,6 +26,7 @@ from mapping_jax.maps.bank import (
     load_bank,
     sample_map,
     shipped_maps,
+    shipped_split,
     split_bank,
 )
 from mapping_jax.maps.generator import TerrainGenerator
@@ -62,5 +63,6 @@ __all__ = [
     "resize",
     "sample_map",
     "shipped_maps",
+    "shipped_split",
     "split_bank",
 ]

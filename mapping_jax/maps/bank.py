@@ -34,6 +34,7 @@ cells). `mapping_jax/maps/data/build_seafloor_train.py` rebuilds it.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import importlib.resources
 from pathlib import Path
@@ -263,3 +264,18 @@ def load_bank(path: str | Path, params, levels: tuple[int, int] | None = None, a
         except ValueError as error:
             raise MapFormatError(name, f"cannot resize to {(n_x, n_y)} and quantise to {lo_hi}: {error}") from None
     return MapBank(heights=jnp.asarray(np.stack(prepared)), augment=augment)
+
+
+VALIDATION_MAPS = 40  # section 5: 40 held-out validation maps
+
+
+def shipped_split(params, n_val: int = VALIDATION_MAPS) -> tuple[MapBank, MapBank]:
+    """(train, validation) banks of the shipped real maps: the split every agent shares.
+
+    The 3 maps that repeat others are dropped (107 left), so no validation map
+    has a twin in training; validation = the last `n_val` (deterministic), drawn
+    in orientation 0 only; train = the others, drawn in their 8 dihedral
+    orientations. Trainers draw from `shipped_split(params)[0]`, evaluations use `[1]`.
+    """
+    train, validation = split_bank(default_bank(params, drop_duplicates=True, augment=True), n_val=n_val)
+    return train, dataclasses.replace(validation, augment=False)
