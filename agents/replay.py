@@ -16,7 +16,9 @@ Pieces:
   kept in one array; `per_init`, `per_add`, `per_sample`, `per_update`.
 * Rank-based PER (the paper, eq. 21: p_i = 1/rank(i)^alpha) -
   `RankReplay`; `rank_init`, `rank_add`, `rank_sample`, `rank_update`,
-  `rank_rerank`, `rank_maybe_rerank`.
+  `rank_rerank`, `rank_maybe_rerank`; `rank_leaf_values` turns |delta| into
+  rank^-alpha priorities for a sum tree (`sum_tree_build`) when the
+  sampleable slots are not one contiguous ring (the trainer's layout).
 * n-step returns - `n_step_return` (pure function of a window) and the
   per-env ring `NStepRing` (`nstep_init`, `nstep_push`, `nstep_emit`).
 * `bytes_per_item`, `linear_schedule` (for the IS exponent beta).
@@ -61,6 +63,14 @@ def linear_schedule(step: Array | int, start: float, end: float, num_steps: int)
     return start + fraction * (end - start)
 
 
+def set_last_wins(array: Array, indices: Array, values: Array) -> Array:
+    """array.at[indices].set(values) with duplicates resolved deterministically (the last wins).
+
+    array (N,), indices (B,), values (B,) -> (N,).
+    """
+    return array.at[indices].set(_last_occurrence_values(indices, values.astype(array.dtype)))
+
+
 def _last_occurrence_values(indices: Array, values: Array) -> Array:
     """For each j, the value of the *last* k with indices[k] == indices[j].
 
@@ -80,7 +90,7 @@ def _last_occurrence_values(indices: Array, values: Array) -> Array:
     return jnp.zeros_like(values).at[order].set(values[order[last_in_group]])
 
 
-def _importance_weights(probabilities: Array, size: Array, beta: Array | float) -> Array:
+def importance_weights(probabilities: Array, size: Array, beta: Array | float) -> Array:
     """Eq. 22 normalised by the batch max: (N P(i))^-beta / max_j (N P(j))^-beta."""
     weights = (size * probabilities) ** (-beta)
     return weights / jnp.max(weights)
@@ -208,6 +218,20 @@ def sum_tree_set(tree: Array, slots: Array, leaf_values: Array) -> Array:
     return tree
 
 
+def sum_tree_build(leaf_values: Array, num_leaves: int) -> Array:
+    """A fresh sum tree (2 num_leaves,) whose first N leaves are `leaf_values` (N,), the rest 0.
+
+    Built bottom-up level by level (parent = left + right, like `sum_tree_set`),
+    so it is bitwise the tree that setting every leaf one by one would give.
+    """
+    level = jnp.zeros((num_leaves,), jnp.float32).at[: leaf_values.shape[0]].set(leaf_values.astype(jnp.float32))
+    levels = [level]
+    while level.shape[0] > 1:
+        level = level[0::2] + level[1::2]
+        levels.append(level)
+    return jnp.concatenate([jnp.zeros((1,), jnp.float32)] + levels[::-1])
+
+
 def sum_tree_sample(tree: Array, key: Array, batch_size: int) -> tuple[Array, Array]:
     """Stratified sampling: one slot from each of `batch_size` equal slices of the total.
 
@@ -268,7 +292,7 @@ def per_sample(replay: PrioritizedReplay, key: Array, batch_size: int, beta: Arr
         indices=slots,
         items=storage_get(replay.storage, slots),
         probabilities=probabilities,
-        weights=_importance_weights(probabilities, replay.storage.size, beta),
+        weights=importance_weights(probabilities, replay.storage.size, beta),
     )
 
 
@@ -373,7 +397,7 @@ def rank_sample(replay: RankReplay, key: Array, batch_size: int, beta: Array | f
         indices=slots,
         items=storage_get(replay.storage, slots),
         probabilities=probabilities,
-        weights=_importance_weights(probabilities, size, beta),
+        weights=importance_weights(probabilities, size, beta),
     )
 
 
@@ -382,14 +406,28 @@ def rank_update(replay: RankReplay, indices: Array, abs_td: Array) -> RankReplay
 
     Duplicate indices: the last wins.
     """
-    values = _last_occurrence_values(indices, jnp.abs(abs_td).astype(jnp.float32))
-    return replay.replace(abs_td=replay.abs_td.at[indices].set(values))
+    return replay.replace(abs_td=set_last_wins(replay.abs_td, indices, jnp.abs(abs_td)))
 
 
 def rank_rerank(replay: RankReplay) -> RankReplay:
     """Sort all slots by |delta| descending (empty slots last); resets num_new."""
     order = jnp.argsort(-replay.abs_td).astype(jnp.int32)
     return replay.replace(slot_by_rank=order, num_new=jnp.zeros((), jnp.int32))
+
+
+def rank_leaf_values(abs_td: Array, alpha: float) -> Array:
+    """Rank-based priorities for a sum tree: (N,) |delta| -> (N,) rank^-alpha (eq. 21).
+
+    Rank 1 is the largest |delta| (ties: lower slot first, the order of
+    `rank_rerank`); +inf (never trained) ranks on top, -inf marks a slot that
+    is not sampleable and gets 0. For buffers whose sampleable slots are not
+    one contiguous ring (so `rank_sample` does not apply): put these values in
+    a sum tree and sample it with `sum_tree_sample`.
+    """
+    order = jnp.argsort(-abs_td).astype(jnp.int32)
+    by_rank = jnp.arange(1, abs_td.shape[0] + 1, dtype=jnp.float32) ** -alpha
+    by_rank = jnp.where(abs_td[order] > -jnp.inf, by_rank, 0.0)
+    return jnp.zeros_like(by_rank).at[order].set(by_rank)
 
 
 def rank_maybe_rerank(replay: RankReplay, update_step: Array, every: int) -> RankReplay:

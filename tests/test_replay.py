@@ -287,3 +287,22 @@ def test_sample_update_insert_step_updates_the_tree_in_place():
     hlo = jax.jit(lambda r, k: jax.lax.scan(step, r, k), donate_argnums=0).lower(replay, keys).compile().as_text()
     tree_copies = [line for line in hlo.splitlines() if "f32[2048]" in line and " copy(" in line]
     assert not tree_copies, tree_copies
+
+
+def test_sum_tree_build_equals_setting_every_leaf():
+    leaves = jnp.asarray(np.random.default_rng(0).uniform(size=11), jnp.float32)
+    built = rp.sum_tree_build(leaves, 16)
+    expected = rp.sum_tree_set(jnp.zeros((32,), jnp.float32), jnp.arange(11), leaves)
+    np.testing.assert_array_equal(np.asarray(built), np.asarray(expected))
+
+
+def test_rank_leaf_values_by_hand():
+    abs_td = jnp.asarray([0.5, -jnp.inf, jnp.inf, 2.0, 0.5], jnp.float32)
+    got = np.asarray(rp.rank_leaf_values(abs_td, 0.5))
+    # ranks: slot 2 (inf) 1, slot 3 2, slot 0 3, slot 4 4 (tie: lower slot first), slot 1 not sampleable.
+    np.testing.assert_allclose(got, [3**-0.5, 0.0, 1.0, 2**-0.5, 4**-0.5], rtol=1e-6)
+
+
+def test_set_last_wins():
+    got = rp.set_last_wins(jnp.zeros((4,)), jnp.asarray([1, 3, 1]), jnp.asarray([5.0, 6.0, 7.0]))
+    np.testing.assert_array_equal(np.asarray(got), [0.0, 7.0, 0.0, 6.0])
