@@ -39,7 +39,7 @@ def make_rollout(params: EnvParams, n_steps: int, with_obs: bool, mesh):
             keys, action_keys, step_keys = split[:, 0], split[:, 1], split[:, 2]
             actions = jax.vmap(lambda k: jax.random.randint(k, (), 0, params.n_actions))(action_keys)
             obs, states, reward, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(step_keys, states, actions, params)
-            checksum = checksum + reward + (obs[:, 0, 0, :].sum(-1) if with_obs else 0.0)
+            checksum = checksum + reward + (obs.sum(axis=(1, 2, 3)) if with_obs else 0.0)  # consume all of obs
             return (states, keys, checksum), None
 
         init = (states, keys, jnp.zeros_like(states.step, jnp.float32))  # per-env, like the sharded inputs
