@@ -119,7 +119,7 @@ def plot_curves(run_dir: Path) -> None:
         axes[1].set_yscale("log")
         axes[1].set_xlabel("env steps")
     if evals:
-        steps = [e["env_steps"] for e in evals]
+        steps = np.array([e["env_steps"] for e in evals], dtype=float)  # floats: scientific tick labels
         axes[2].errorbar(steps, [e["end"]["mean"] for e in evals], yerr=[e["end"]["std"] for e in evals],
                          fmt="o-", label="at end")
         axes[2].errorbar(steps, [e["after_50"]["mean"] for e in evals], yerr=[e["after_50"]["std"] for e in evals],
