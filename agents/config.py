@@ -258,16 +258,10 @@ class TrainConfig:
 # Presets
 # ---------------------------------------------------------------------------
 
-_PAPER_RAINBOW = dict(
-    algorithm="rainbow",
-    env_preset="large",
-    torso="deep",
-    reward_l=1.0,
-    reward_h=25.0,
+# Shared by the paper's runs: 10M steps, theta decaying over 5M, a 1.5M rank-based PER buffer.
+_PAPER_COMMON = dict(
     collision_free=False,
-    lr=1e-6,
     total_env_steps=10_000_000,
-    exploration_off_step=5_000_000,
     theta_decay_steps=5_000_000,
     buffer_size=1_500_000,
     num_envs=8,
@@ -278,28 +272,30 @@ _PAPER_RAINBOW = dict(
     per_scheme="rank",
 )
 
+_PAPER_RAINBOW = dict(
+    _PAPER_COMMON,
+    algorithm="rainbow",
+    env_preset="large",
+    torso="deep",
+    reward_l=1.0,
+    reward_h=25.0,
+    lr=1e-6,
+    exploration_off_step=5_000_000,
+)
+
 PRESETS: dict[str, dict[str, Any]] = {
     # Section 5.1: DDDQN on the small map, l = 10, h = 100, Adam 1e-7, 800 steps.
     "dddqn_small": dict(
+        _PAPER_COMMON,
         algorithm="dddqn",
         env_preset="small",
         torso="shallow",
         reward_l=10.0,
         reward_h=100.0,
-        collision_free=False,
         lr=1e-7,
         n_step=1,
         priority="q_normalised",
-        total_env_steps=10_000_000,
-        exploration_off_step=0,
-        theta_decay_steps=5_000_000,
-        buffer_size=1_500_000,
-        num_envs=8,
-        batch_size=32,
-        env_steps_per_update=4,
-        learning_starts=50_000,
-        target_update_period=8000,
-        per_scheme="rank",
+        exploration_off_step=0,  # 0 = never switched off
     ),
     # Section 5.2 / Table 1 (large map, l = 1). The base run is h = 25 with collisions terminal.
     "rainbow_large": dict(_PAPER_RAINBOW),
