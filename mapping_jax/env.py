@@ -161,9 +161,8 @@ def step_with_noise(
     measured = hits.measured & moves
     size_x, size_y, _ = params.grid_shape
     cells = jnp.where(measured, hits.cell[:, 0] * size_y + hits.cell[:, 1], size_x * size_y)  # flat; off-grid if none
-    increment = jnp.where(measured, measurement_logodds(hits, state.litter, noise.sensor_uniform), 0.0)
-    flat_belief = state.belief.reshape(-1)
-    new_flat_belief = flat_belief.at[cells].add(increment, mode="drop")
+    increment = measurement_logodds(hits, state.litter, noise.sensor_uniform)  # dropped where cells is off-grid
+    new_flat_belief = state.belief.reshape(-1).at[cells].add(increment, mode="drop")
 
     # Counts and rewards, evaluated once per distinct hit cell.
     first = first_occurrence(cells, measured, size_x * size_y)
@@ -171,12 +170,12 @@ def step_with_noise(
     old_l, new_l = gather(state.belief), new_flat_belief.at[cells].get(mode="fill", fill_value=0.0)
     litter_threshold = jnp.float32(params.litter_logodds)
     discovered_threshold = jnp.float32(params.discovered_logodds)
-    was_labelled_now, is_labelled_now = old_l >= litter_threshold, new_l >= litter_threshold
+    was_certain, is_certain = old_l >= litter_threshold, new_l >= litter_threshold
     is_litter = gather(state.litter)
-    change = first * (is_labelled_now.astype(jnp.int32) - was_labelled_now.astype(jnp.int32))
+    change = first * (is_certain.astype(jnp.int32) - was_certain.astype(jnp.int32))
     n_found = state.n_found + jnp.sum(jnp.where(is_litter, change, 0))
     n_false = state.n_false + jnp.sum(jnp.where(is_litter, 0, change))
-    newly_labelled = first & is_labelled_now & ~gather(state.labelled)
+    newly_labelled = first & is_certain & ~gather(state.labelled)
     newly_discovered = first & (jnp.abs(new_l) >= discovered_threshold) & ~gather(state.discovered)
     entropy_change = jnp.sum(jnp.where(first, binary_entropy(new_l) - binary_entropy(old_l), 0.0))
 
