@@ -27,6 +27,7 @@ from mapping_jax.types import EnvParams
 
 Algorithm = Literal["rainbow", "dddqn"]
 Torso = Literal["deep", "shallow"]
+View = Literal["global", "egocentric"]
 PriorityMode = Literal["q_normalised", "td", "loss", "uniform"]
 PerScheme = Literal["proportional", "rank"]
 ExplorationMode = Literal["entropy", "linear", "none"]
@@ -53,6 +54,7 @@ class TrainConfig:
     # ---- network -----------------------------------------------------------
     algorithm: Algorithm = "rainbow"  # rainbow: C51 + noisy; dddqn: expected Q, epsilon-greedy
     torso: Torso = "deep"
+    view: View = "global"  # network input: the observation as it is, or agent-centred (networks.egocentric_view)
     dueling: bool = True
     num_atoms: int = 51
     v_min: float = -10.0
@@ -83,6 +85,7 @@ class TrainConfig:
 
     # ---- schedule ----------------------------------------------------------
     num_envs: int = 32
+    stagger_starts: bool = False  # first episodes of the envs end at staggered times (uniform in 1..max_steps)
     total_env_steps: int = 10_000_000
     learning_starts: int = 20_000  # transitions in the buffer before the first update
     env_steps_per_update: int = 8  # replay ratio: one gradient update per this many env steps
@@ -118,6 +121,7 @@ class TrainConfig:
         need(self.train_start in ("random", "centre"), f"train_start must be random or centre, got {self.train_start!r}")
         need(self.algorithm in ("rainbow", "dddqn"), f"algorithm must be 'rainbow' or 'dddqn', got {self.algorithm!r}")
         need(self.torso in ("deep", "shallow"), f"torso must be 'deep' or 'shallow', got {self.torso!r}")
+        need(self.view in ("global", "egocentric"), f"view must be 'global' or 'egocentric', got {self.view!r}")
         need(self.num_atoms >= 2, f"num_atoms must be >= 2, got {self.num_atoms}")
         need(self.v_max > self.v_min, f"v_max must exceed v_min, got [{self.v_min}, {self.v_max}]")
         need(self.sigma0 >= 0, f"sigma0 must be >= 0, got {self.sigma0}")

@@ -146,6 +146,62 @@ class SpectralNormDense(nn.Module):
 
 
 # ---------------------------------------------------------------------------
+# Views: what the torso sees of the observation
+# ---------------------------------------------------------------------------
+
+# Values of the egocentric channels outside the operating area: a wall of
+# maximal height, no belief, nothing left to discover, "outside".
+_OUTSIDE = (1.0, 0.0, -1.0, -1.0)
+
+
+def agent_cell(obs: Array) -> Array:
+    """(2,) int32 (x, y) map cell of the agent, read from the position channel of one obs.
+
+    The position channel is -1 everywhere but at the agent's padded cell,
+    where it is 2 z / (Z - 1) - 1 > -1 (the agent always flies at z >= 1).
+    """
+    flat = jnp.argmax(obs[..., 3].reshape(-1))
+    width = obs.shape[1]
+    return jnp.stack([flat // width - 1, flat % width - 1]).astype(jnp.int32)
+
+
+def egocentric_view(obs: Array) -> Array:
+    """(B, X+2, Y+2, 5) observations -> (B, S, S, 8) two-scale agent-centred views.
+
+    The map's height, belief and entropy channels plus an inside/outside
+    channel are re-centred on the agent's cell (`agent_cell`, so the view is a
+    function of the observation alone) on a 2S x 2S canvas, S = the next even
+    number >= max(X, Y): from any cell the whole map is on it. Cells off the
+    map take the `_OUTSIDE` values. Two S x S views are stacked on channels:
+
+      channels 0-3  fine:   the central S x S crop (agent at [S/2, S/2]), full resolution;
+      channels 4-7  coarse: the whole canvas, 2 x 2 average-pooled (agent in cell [S/2, S/2]).
+
+    Translation-equivariance of the convolutions then applies to the agent's
+    surroundings: "unexplored valley two cells to my left" looks the same
+    wherever the agent is. Rotation and altitude channels are dropped: for the
+    planar action sets they are constant.
+    """
+    size_x, size_y = obs.shape[1] - 2, obs.shape[2] - 2
+    size = max(size_x, size_y) + max(size_x, size_y) % 2  # S
+    fill = jnp.asarray(_OUTSIDE, obs.dtype)
+
+    def one(o: Array) -> Array:
+        maps = jnp.concatenate([o[1:-1, 1:-1, :3], jnp.ones((size_x, size_y, 1), o.dtype)], axis=-1)
+        canvas = jnp.pad(maps - fill, ((size, size), (size, size), (0, 0))) + fill
+        x, y = agent_cell(o)
+        view = jax.lax.dynamic_slice(canvas, (x, y, 0), (2 * size, 2 * size, 4))  # agent at [S, S]
+        fine = view[size // 2: size // 2 + size, size // 2: size // 2 + size]
+        coarse = view.reshape(size, 2, size, 2, 4).mean(axis=(1, 3))
+        return jnp.concatenate([fine, coarse], axis=-1)
+
+    return jax.vmap(one)(obs)
+
+
+VIEWS = {"global": lambda obs: obs, "egocentric": egocentric_view}
+
+
+# ---------------------------------------------------------------------------
 # Torsos: (B, H, W, C) -> (B, F) features
 # ---------------------------------------------------------------------------
 
@@ -251,6 +307,7 @@ class QNetwork(nn.Module):
 
     num_actions: int
     torso: str = "deep"  # "deep" | "shallow"
+    view: str = "global"  # "global" (the observation as it is) | "egocentric" (`egocentric_view`)
     dueling: bool = True
     distributional: bool = True
     noisy: bool = True
@@ -266,6 +323,10 @@ class QNetwork(nn.Module):
         noise_key: Array | None = None,
         update_spectral: bool = False,
     ) -> QNetworkOutput:
+        if self.view not in VIEWS:
+            raise ValueError(f"view must be one of {', '.join(VIEWS)}, got {self.view!r}")
+        batch = obs.shape[0]
+        obs = VIEWS[self.view](obs)
         if self.torso == "deep":
             features = DeepTorso()(obs, update_spectral)
         elif self.torso == "shallow":
@@ -283,7 +344,6 @@ class QNetwork(nn.Module):
                 return NoisyDense(size, self.sigma0, name=name)(features, key)
             return nn.Dense(size, name=name)(features)
 
-        batch = obs.shape[0]
         advantages = head_layer(self.num_actions * outputs_per_action, advantage_key, "advantage")
         advantages = advantages.reshape(batch, self.num_actions, outputs_per_action)
         if self.dueling:

@@ -163,6 +163,7 @@ def make_network(config: TrainConfig, env_params: EnvParams) -> QNetwork:
     return QNetwork(
         num_actions=env_params.n_actions,
         torso=config.torso,
+        view=config.view,
         dueling=config.dueling,
         distributional=config.distributional,
         noisy=config.noisy,
@@ -287,6 +288,9 @@ def make_train(config: TrainConfig, train_maps: Any) -> TrainFns:
     def init(key: Array) -> TrainState:
         key, key_net, key_env = jax.random.split(key, 3)
         obs, env_state = jax.vmap(lambda k: reset(k, env_params, train_maps))(jax.random.split(key_env, num_envs))
+        if config.stagger_starts:  # the first episodes are cut (truncated) after 1..max_steps steps
+            elapsed = jax.random.randint(jax.random.fold_in(key_env, 1), (num_envs,), 0, env_params.max_steps)
+            env_state = env_state.replace(step=elapsed.astype(env_state.step.dtype))
         variables = network.init(key_net, obs[:1])
         variables = dict(variables)
         empty = lambda shape, dtype: jnp.zeros((rows_cap, num_envs) + shape, dtype)

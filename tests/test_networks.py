@@ -184,3 +184,84 @@ def test_deep_net_spectral_layer_is_normalised_at_init(rainbow_deep):
     # Power iteration converges slowly on a random matrix (its top singular
     # values nearly coincide); `init_power_iterations` brings it within 1%.
     assert np.linalg.norm(kernel @ u) == pytest.approx(top, rel=1e-2)
+
+
+# ---------------------------------------------------------------------------
+# Egocentric view
+# ---------------------------------------------------------------------------
+
+
+def _egocentric_numpy(obs: np.ndarray) -> np.ndarray:
+    """Literal reading of `egocentric_view` for one obs: loop over view cells."""
+    size_x, size_y = obs.shape[0] - 2, obs.shape[1] - 2
+    size = max(size_x, size_y) + max(size_x, size_y) % 2
+    x, y = np.argwhere(obs[..., 3] > -1)[0] - 1
+    outside = np.array([1.0, 0.0, -1.0, -1.0])
+
+    def cell(i: int, j: int) -> np.ndarray:
+        if 0 <= i < size_x and 0 <= j < size_y:
+            return np.append(obs[i + 1, j + 1, :3], 1.0)
+        return outside
+
+    canvas = np.array([[cell(x + di, y + dj) for dj in range(-size, size)] for di in range(-size, size)])
+    fine = canvas[size // 2: size // 2 + size, size // 2: size // 2 + size]
+    coarse = canvas.reshape(size, 2, size, 2, 4).mean(axis=(1, 3))
+    return np.concatenate([fine, coarse], axis=-1)
+
+
+@pytest.mark.parametrize("preset", ["large", "small"])
+def test_egocentric_view_matches_numpy_and_centres_the_agent(preset):
+    from agents.networks import agent_cell, egocentric_view
+    from mapping_jax.env import reset
+    from mapping_jax.types import EnvParams
+    from tests.conftest import random_bank
+
+    params = EnvParams.preset(preset)
+    bank = random_bank(params, n=3)
+    obs, state = jax.vmap(lambda k: reset(k, params, bank))(jax.random.split(jax.random.PRNGKey(4), 5))
+    views = np.asarray(jax.jit(egocentric_view)(obs))
+    size = params.grid_shape[0] + params.grid_shape[0] % 2
+    assert views.shape == (5, size, size, 8)
+    for b in range(5):
+        np.testing.assert_array_equal(agent_cell(obs[b]), state.position[b, :2])
+        np.testing.assert_allclose(views[b], _egocentric_numpy(np.asarray(obs[b])), atol=1e-6)
+        x, y = np.asarray(state.position[b, :2])
+        np.testing.assert_allclose(views[b, size // 2, size // 2, :3], obs[b, x + 1, y + 1, :3], atol=1e-6)
+
+
+def test_egocentric_view_is_translation_equivariant():
+    """The same surroundings at two absolute places give the same central view."""
+    from agents.networks import egocentric_view
+    from mapping_jax.observation import observe
+    from mapping_jax.types import EnvParams, EnvState
+
+    params = EnvParams.large()
+    rng = np.random.default_rng(0)
+    heights = np.full((32, 32), 5, np.int32)
+    belief = np.zeros((32, 32), np.float32)
+    patch_h, patch_b = rng.integers(3, 13, (5, 5)), rng.normal(0, 3, (5, 5)).astype(np.float32)
+    obs = []
+    for x, y in [(6, 9), (20, 17)]:
+        h, b = heights.copy(), belief.copy()
+        h[x - 2: x + 3, y - 2: y + 3], b[x - 2: x + 3, y - 2: y + 3] = patch_h, patch_b
+        state = EnvState(heights=jnp.asarray(h), litter=jnp.zeros((32, 32), bool), belief=jnp.asarray(b),
+                         labelled=jnp.zeros((32, 32), bool), discovered=jnp.zeros((32, 32), bool),
+                         position=jnp.array([x, y, 14]), rotation=jnp.eye(3, dtype=jnp.int32),
+                         step=jnp.int32(0), entropy_sum=jnp.float32(0), n_found=jnp.int32(0),
+                         n_false=jnp.int32(0), n_labelled=jnp.int32(0), n_discovered=jnp.int32(0),
+                         position_history=-jnp.ones((22, 3), jnp.int32), map_id=jnp.int32(0),
+                         augmentation=jnp.int32(0))
+        obs.append(observe(state, params))
+    views = np.asarray(egocentric_view(jnp.stack(obs)))
+    np.testing.assert_array_equal(views[0, 12:21, 12:21, :4], views[1, 12:21, 12:21, :4])
+    assert not np.array_equal(views[0, ..., 4:], views[1, ..., 4:])  # the map border is elsewhere
+
+
+def test_egocentric_network_runs_on_observations():
+    net = QNetwork(num_actions=8, torso="shallow", view="egocentric", num_atoms=11)
+    obs = _obs(jax.random.PRNGKey(0), 2).at[..., 3].set(-1.0).at[:, 5, 7, 3].set(0.2)
+    variables = net.init(jax.random.PRNGKey(1), obs)
+    assert variables["params"]["ShallowTorso_0"]["Conv_0"]["kernel"].shape == (8, 8, 8, 32)
+    assert net.apply(variables, obs).q_values.shape == (2, 8)
+    with pytest.raises(ValueError, match="view must be one of"):
+        QNetwork(num_actions=8, torso="shallow", view="polar").init(jax.random.PRNGKey(1), obs)

@@ -216,6 +216,23 @@ def test_terminate_mode_stores_terminal_collisions(bank):
     np.testing.assert_allclose(np.asarray(batch.ret), -1.0)
 
 
+def test_staggered_starts_truncate_the_first_episodes_at_different_times(bank):
+    config = tiny(stagger_starts=True, max_steps=40, num_envs=8, iterations_per_chunk=20)
+    fns = _make(config, bank)
+    ts = fns.init(jax.random.PRNGKey(3))
+    elapsed = np.asarray(ts.env_state.step)
+    assert elapsed.min() >= 0 and elapsed.max() < 40 and len(set(elapsed.tolist())) > 4
+    np.testing.assert_array_equal(np.asarray(_make(tiny(max_steps=40, num_envs=8), bank).init(
+        jax.random.PRNGKey(3)).env_state.step), 0)  # off: every env starts a fresh episode
+    for _ in range(40 // config.iterations_per_update):
+        ts, _ = fns.block(ts, False)
+    rows = ts.replay.rows
+    truncated = np.asarray(rows.truncated[:40])
+    for env in range(8):  # the first episode ends after 40 - elapsed steps, as a timeout (not terminal)
+        assert np.argmax(truncated[:, env]) == 40 - elapsed[env] - 1
+    assert not np.asarray(rows.terminated).any()
+
+
 def test_sampling_frequencies_follow_priorities(collision_free_fns):
     """The trainer's PER draws slot i with P(i) = p_i / sum p (stratified sum tree) and eq. 22 weights."""
     fns = collision_free_fns

@@ -1,0 +1,140 @@
+"""The learning study: variants of the `cpu` preset, several seeds each, one table.
+
+    python -m experiments.study --out runs/study --variants global egocentric --seeds 0 1
+    python -m experiments.study --out runs/study --report            # the table only
+
+Every variant is the `cpu` preset with a few `--set` overrides (`VARIANTS`)
+and the study schedule (`SCHEDULE`, the same env-step budget for every
+variant). Each (variant, seed) is one `experiments.train` run in
+`OUT/<variant>_s<seed>`: finished runs are skipped, interrupted ones resume
+bit for bit (`--resume`). `--jobs 2` trains two runs at a time.
+
+The report evaluates each run's final policy with the README protocol (the
+40 held-out maps, centre start, collisions forbidden, oscillation breaker),
+caches the curve in `<run>/study_eval.json`, and writes `OUT/study.md`: per
+variant the litter found after 25 / 50 / 100 / 200 / 350 / 400 steps as mean
++- std over seeds, with the env steps, updates and training minutes reached
+(from `metrics.jsonl`, so variants of different speed can be compared at
+equal wall-clock too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+STEPS = (25, 50, 100, 200, 350, 400)
+
+# The study budget: 600k env steps with the cpu preset's schedule scaled to it.
+SCHEDULE = ("total_env_steps=600000", "theta_decay_steps=300000", "exploration_off_step=480000",
+            "eval_every_env_steps=100000")
+
+VARIANTS: dict[str, tuple[str, ...]] = {
+    "global": (),  # the cpu preset as it is
+    "egocentric": ("view=egocentric",),
+    "ego_stagger": ("view=egocentric", "stagger_starts=true"),
+}
+
+
+def run_dir(out: Path, variant: str, seed: int) -> Path:
+    return out / f"{variant}_s{seed}"
+
+
+def train_command(out: Path, variant: str, seed: int) -> list[str]:
+    """The `experiments.train` command of one run (new or resumed)."""
+    path = run_dir(out, variant, seed)
+    command = [sys.executable, "-m", "experiments.train", "--out", str(path), "--no-progress"]
+    if (path / "config.json").exists():
+        return command + ["--resume"]
+    sets = [f"seed={seed}", *SCHEDULE, *VARIANTS[variant]]
+    return command + ["--config", "cpu"] + [arg for s in sets for arg in ("--set", s)]
+
+
+def finished(path: Path) -> bool:
+    return (path / "final_eval.json").exists()
+
+
+def train_all(out: Path, variants: list[str], seeds: list[int], jobs: int) -> None:
+    """Train every unfinished (variant, seed), `jobs` at a time; logs in `<run>.log`."""
+    pending = [(v, s) for v in variants for s in seeds if not finished(run_dir(out, v, s))]
+    running: list[subprocess.Popen] = []
+    out.mkdir(parents=True, exist_ok=True)
+    while pending or running:
+        running = [p for p in running if p.poll() is None]
+        while pending and len(running) < jobs:
+            variant, seed = pending.pop(0)
+            command = train_command(out, variant, seed)
+            print(" ".join(command[1:]), flush=True)
+            log = open(run_dir(out, variant, seed).with_suffix(".log"), "a")
+            running.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT))
+        time.sleep(5)
+
+
+def run_curve(path: Path) -> dict:
+    """Litter-found statistics of a run's final policy (cached in study_eval.json)."""
+    cache = path / "study_eval.json"
+    if cache.exists():
+        return json.loads(cache.read_text())
+    from experiments.evaluate import evaluate, load_agent
+    from experiments.train import training_maps
+    from agents.config import TrainConfig
+
+    config = TrainConfig.from_json((path / "config.json").read_text())
+    params = config.eval_env_params()
+    _, validation = training_maps(config)
+    results = evaluate(load_agent(str(path), params), params, validation, episodes=40, seed=0)
+    metrics = [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()]
+    record = dict(
+        env_steps=metrics[-1]["env_steps"], updates=metrics[-1]["updates"],
+        minutes=sum(m["chunk_seconds"] for m in metrics) / 60.0,
+        litter={str(t): results.row(t)["mean"] for t in STEPS},
+    )
+    cache.write_text(json.dumps(record, indent=1))
+    return record
+
+
+def report(out: Path, variants: list[str], seeds: list[int]) -> str:
+    """Markdown table, one row per variant: mean +- std over its finished seeds."""
+    header = ("| variant | overrides | seeds | " + " | ".join(f"@{t}" for t in STEPS)
+              + " | env steps | updates | train min |")
+    lines = [header, "|" + "---|" * (header.count("|") - 1)]
+    for variant in variants:
+        runs = [run_curve(run_dir(out, variant, s)) for s in seeds if finished(run_dir(out, variant, s))]
+        if not runs:
+            continue
+        cells = []
+        for t in STEPS:
+            values = np.array([r["litter"][str(t)] for r in runs])
+            cells.append(f"{values.mean():.1f} ± {values.std():.1f}")
+        mean = lambda key: np.mean([r[key] for r in runs])
+        lines.append(f"| {variant} | {' '.join(VARIANTS[variant]) or '(cpu preset)'} | {len(runs)} | "
+                     + " | ".join(cells) + f" | {mean('env_steps'):.0f} | {mean('updates'):.0f} | {mean('minutes'):.0f} |")
+    text = "\n".join(lines) + "\n"
+    (out / "study.md").write_text(text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True, help="study directory (one run directory per variant and seed)")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
+    parser.add_argument("--jobs", type=int, default=1, help="runs trained at the same time")
+    parser.add_argument("--report", action="store_true", help="only evaluate finished runs and print the table")
+    args = parser.parse_args(argv)
+    if args.jobs < 1:
+        sys.exit(f"error: --jobs must be >= 1, got {args.jobs}")
+    out = Path(args.out)
+    if not args.report:
+        train_all(out, args.variants, args.seeds, args.jobs)
+    print(report(out, args.variants, args.seeds), end="")
+
+
+if __name__ == "__main__":
+    main()
