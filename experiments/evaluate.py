@@ -375,7 +375,7 @@ def load_agent(spec: str, params: EnvParams, breaker: bool | None = None) -> Pol
     """A policy from its command-line name.
 
     Args:
-      spec: "lawnmower", "random", "greedy" (optionally "+breaker"), or the path
+      spec: "lawnmower", "random", "greedy", "planner" (optionally "+breaker"), or the path
         of a trained run directory, loaded with `agents.train.policy_from_run`.
       params: the env the policy will act in (a checkpoint must match its grid and actions).
       breaker: wrap with the oscillation breaker; None = the paper's protocol
