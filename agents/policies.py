@@ -305,7 +305,7 @@ def expected_cell_reward(
 class PlannerCarry(NamedTuple):
     """What the planner computes once per episode from the height map (known a priori).
 
-    prior_logodds: (X, Y) float32 logit of `litter_prior`.
+    prior_logodds: (X, Y) float32 logit of `litter_prior`, clipped to [1e-4, 1 - 1e-4].
     cells: (X * Y, R) int32 flat cell i * Y + j that ray r measures from (x, y) at the
       episode's altitude (pose index x * Y + y); X * Y where the ray measures nothing.
     log_ratio: (X * Y, R) float32 logit(c) of that measurement (0 where none).
