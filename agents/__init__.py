@@ -1,8 +1,18 @@
-"""Learning agents for underwater mapping: building blocks for DDDQN and Rainbow.
+"""The learner (DDDQN, Rainbow) as small parts, for any env with the `agents.envs.LearnerEnv` interface.
 
-* `agents.networks` - flax Q-networks (shallow / deep torso, dueling, noisy, C51).
-* `agents.replay`   - device-array replay: storage, sum-tree PER, rank PER, n-step.
-* `agents.losses`   - double-Q TD, C51 projection and loss, eq. 23 and eq. 31.
+* `agents.config`      - typed config parts (env, network, optimiser, replay, exploration, schedule).
+* `agents.overrides`   - the one `--set key=value` parser.
+* `agents.presets`     - the paper's runs, `cpu`, `tiny`, `coverage`.
+* `agents.envs`        - the env interface; the mapping env and the coverage gridworld behind it.
+* `agents.networks`    - flax Q-networks (shallow / deep torso, dueling, noisy, C51), the observation transform.
+* `agents.exploration` - epsilon-greedy / noisy acting with entropy-dependent epsilon (eq. 30).
+* `agents.replay`      - compact rows, sum-tree and rank PER, n-step targets, IS weights.
+* `agents.losses`      - double-Q TD, C51 projection and loss, eq. 23, eq. 31.
+* `agents.learner`     - `make_train`: the parts composed into jitted acting, storing and learning.
+* `agents.runs`        - the resumable training loop, run directories, trained policies.
+* `agents.policies`    - baselines (lawn mower, random, greedy information gain, breaker, Q adapter).
+* `agents.evaluation`  - the evaluation protocol of section 5; `agents.reports`, `agents.plots` its outputs.
+* `agents.checkpoint`  - atomic, bitwise-exact checkpoints.
 
 Import the submodules directly (e.g. `from agents import replay`); this
 package file imports nothing so that `import agents` stays cheap.

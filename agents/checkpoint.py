@@ -83,11 +83,6 @@ def latest_checkpoint(directory: str | Path) -> Path | None:
     return path if (path / MANIFEST).exists() else None
 
 
-def read_meta(path: str | Path) -> dict[str, Any]:
-    with open(Path(path) / MANIFEST) as f:
-        return json.load(f)["meta"]
-
-
 def load_checkpoint(path: str | Path, template: Any) -> tuple[Any, dict[str, Any]]:
     """Read a checkpoint into the structure of `template` (a pytree or its `jax.eval_shape`).
 

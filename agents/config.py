@@ -1,18 +1,24 @@
-"""Typed training configurations for DDDQN and Rainbow, the paper's presets, CLI overrides.
+"""Typed training configurations, one part per component.
 
-    config = get_config("cpu", total_env_steps=2_000_000)          # preset + overrides
-    config = apply_overrides(config, ["lr=3e-4", "torso=deep"])    # `--set key=value` strings
-    config.env_params()                                            # the training env (EnvParams)
+    config = get_config("cpu")                                         # a preset (agents.presets)
+    config = apply_overrides(config, ["optimiser.lr=3e-4", "torso=deep"])   # `--set` (agents.overrides)
+    config.env.params()                                                # the training env (EnvParams)
 
-`TrainConfig` is a frozen, hashable dataclass: it is closed over by the
-jitted training functions, so two configs that compare equal compile to the
-same program. `__post_init__` validates every field and raises one
-`ValueError` listing all problems.
+A `TrainConfig` is a frozen, hashable tree of parts, each read by one component:
 
-Presets (`PRESETS`): the paper's runs (section 5.1 `dddqn_small`, section 5.2
-/ Table 1 `rainbow_large*`) with the paper's hyper-parameters, and `cpu`, a
-setting tuned to learn within about an hour on a 2-core CPU (large env,
-collision-free, many parallel envs, larger learning rate, smaller buffer).
+  env          `EnvConfig`          which env, its rewards, horizon, collision mode, replay storage of its state
+  network      `NetworkConfig`      agents.networks
+  optimiser    `OptimiserConfig`    the loss and Adam (agents.learner)
+  replay       `ReplayConfig`       agents.replay: capacity, batch, n-step targets, PER
+  exploration  `ExplorationConfig`  agents.exploration (eq. 30)
+  schedule     `ScheduleConfig`     the learner's and the run's timing
+
+Every part checks its own fields (types included: an int field rejects 10.5,
+a bool rejects "yes", floats must be finite unless marked) and `TrainConfig`
+the rules that span parts; construction raises one `ValueError` listing every
+problem. `None` means "off" / "the default of the env" wherever a field can
+be switched off. `TrainConfig.from_dict` also reads the flat config.json of
+runs saved before the parts existed (`LEGACY_FIELDS`).
 """
 
 from __future__ import annotations
@@ -20,182 +26,255 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import numbers
+import types
 import typing
-from typing import Any, Literal
+from typing import Any, Literal, Optional
 
 from mapping_jax.types import EnvParams
 
-Algorithm = Literal["rainbow", "dddqn"]
-Torso = Literal["deep", "shallow"]
-PriorityMode = Literal["q_normalised", "td", "loss", "uniform"]
-PerScheme = Literal["proportional", "rank"]
-ExplorationMode = Literal["entropy", "linear", "none"]
+INF_OK = {"allow_inf": True}  # field metadata: math.inf is a meaningful value (e.g. reward_h)
+
+
+# ---------------------------------------------------------------------------
+# Field type checks
+# ---------------------------------------------------------------------------
+
+
+def _type_problem(name: str, value: Any, kind: Any, allow_inf: bool) -> str | None:
+    """Why `value` is not a `kind` (None if it is). Handles Optional, Literal, bool, int, float, str, tuples."""
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _type_problem(name, value, inner[0], allow_inf) if len(inner) == 1 else None
+    if origin is Literal:
+        return None if value in args else f"{name} must be one of {', '.join(map(repr, args))}, got {value!r}"
+    if kind is bool:
+        return None if isinstance(value, bool) else f"{name} must be a bool, got {value!r}"
+    if kind is int:
+        ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+        return None if ok else f"{name} must be an integer, got {value!r}"
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real):
+            return f"{name} must be a number, got {value!r}"
+        if math.isnan(value) or (math.isinf(value) and not allow_inf):
+            return f"{name} must be finite, got {value!r}"
+        return None
+    if kind is str:
+        return None if isinstance(value, str) else f"{name} must be a string, got {value!r}"
+    if origin is tuple:
+        return None if isinstance(value, tuple) else f"{name} must be a tuple, got {value!r}"
+    return None
+
+
+def check_fields(obj: Any) -> list[str]:
+    """Type problems of every field of the dataclass `obj`; ints given to float fields become floats."""
+    hints = typing.get_type_hints(type(obj))
+    problems = []
+    for field in dataclasses.fields(obj):
+        value = getattr(obj, field.name)
+        problem = _type_problem(field.name, value, hints[field.name], field.metadata.get("allow_inf", False))
+        if problem:
+            problems.append(problem)
+        elif hints[field.name] in (float, Optional[float]) and isinstance(value, numbers.Real):
+            object.__setattr__(obj, field.name, float(value))
+    return problems
+
+
+class _Part:
+    """Mixin of the config parts: type checks, then `rules()`; one ValueError listing all problems."""
+
+    def __post_init__(self) -> None:
+        problems = self.problems()
+        if problems:
+            raise ValueError(f"invalid {type(self).__name__}: " + "; ".join(problems))
+
+    def problems(self) -> list[str]:
+        problems = check_fields(self)
+        return problems or [message for ok, message in self.rules() if not ok]
+
+    def rules(self) -> list[tuple[bool, str]]:
+        return []
+
+
+# ---------------------------------------------------------------------------
+# The parts
+# ---------------------------------------------------------------------------
 
 
 @dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Everything a training run depends on. Units: env steps unless noted.
+class EnvConfig(_Part):
+    """The training env. `kind` "mapping": the litter-mapping env on the preset `preset`;
+    "coverage": the 2D coverage gridworld (`mapping_jax.gridworld`) on the layout `layout`."""
 
-    "env steps" count transitions summed over the `num_envs` parallel envs.
-    """
-
-    name: str = "custom"
-    seed: int = 0
-
-    # ---- environment (training) ------------------------------------------
-    env_preset: Literal["small", "large"] = "large"
-    reward_l: float = 1.0  # l of eq. 26
-    reward_h: float = 25.0  # h of eq. 27; math.inf = no entropy reward
-    max_steps: int = 0  # episode length; 0 = the preset's (400 large, 800 small)
-    collision_free: bool = True  # forbid illegal actions, store them as terminal r=-1 (Figure 9)
+    kind: Literal["mapping", "coverage"] = "mapping"
+    preset: Literal["small", "large"] = "large"
+    reward_l: float = 1.0  # l of eq. 26 (a divisor: R_L = new litter cells / l)
+    reward_h: float = dataclasses.field(default=25.0, metadata=INF_OK)  # h of eq. 27; inf = no entropy reward
+    max_steps: Optional[int] = None  # episode length; None = the preset's (400 large, 800 small; 100 coverage)
+    collision_free: bool = True  # forbid illegal actions, store them as terminal r = -1 (Figure 9)
     train_start: Literal["random", "centre"] = "random"
+    belief_dtype: Literal["int8", "float16"] = "int8"  # mapping: stored log-odds, clipped to +-belief_clip
+    belief_clip: float = 20.0
+    layout: str = "random"  # coverage: a layout of `mapping_jax.gridworld.LAYOUTS` or "random"
 
-    # ---- network -----------------------------------------------------------
-    algorithm: Algorithm = "rainbow"  # rainbow: C51 + noisy; dddqn: expected Q, epsilon-greedy
-    torso: Torso = "deep"
+    def rules(self):
+        return [
+            (self.reward_l > 0, f"reward_l must be > 0, got {self.reward_l}"),
+            (self.reward_h > 0, f"reward_h must be > 0 (inf = no entropy reward), got {self.reward_h}"),
+            (self.max_steps is None or self.max_steps >= 1, f"max_steps must be >= 1 (None = preset), got {self.max_steps}"),
+            (self.belief_clip > 0, f"belief_clip must be > 0, got {self.belief_clip}"),
+        ]
+
+    def params(self) -> EnvParams:
+        """The mapping env's EnvParams: the preset with these rewards, horizon and collision mode."""
+        overrides: dict[str, Any] = dict(
+            reward_l=self.reward_l,
+            reward_h=self.reward_h,
+            collision_mode="forbid" if self.collision_free else "terminate",
+            start=self.train_start,
+        )
+        if self.max_steps is not None:
+            overrides["max_steps"] = self.max_steps
+        return EnvParams.preset(self.preset, **overrides)
+
+    def eval_params(self) -> EnvParams:
+        """Validation protocol (section 5): start at the map centre, collisions forbidden."""
+        return dataclasses.replace(self.params(), collision_mode="forbid", start="centre")
+
+
+@dataclasses.dataclass(frozen=True)
+class NetworkConfig(_Part):
+    """agents.networks.QNetwork. "rainbow": C51 head + noisy layers; "dddqn": expected Q, epsilon-greedy."""
+
+    algorithm: Literal["rainbow", "dddqn"] = "rainbow"
+    torso: Literal["deep", "shallow"] = "deep"
     dueling: bool = True
     num_atoms: int = 51
     v_min: float = -10.0
     v_max: float = 60.0
     sigma0: float = 0.5  # noisy-layer initial sigma
 
-    # ---- optimisation ------------------------------------------------------
+    @property
+    def rainbow(self) -> bool:
+        """Distributional (C51) head and noisy layers: the two go together here."""
+        return self.algorithm == "rainbow"
+
+    def rules(self):
+        return [
+            (self.num_atoms >= 2, f"num_atoms must be >= 2, got {self.num_atoms}"),
+            (self.v_max > self.v_min, f"v_max must exceed v_min, got [{self.v_min}, {self.v_max}]"),
+            (self.sigma0 >= 0, f"sigma0 must be >= 0, got {self.sigma0}"),
+        ]
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimiserConfig(_Part):
+    """Adam on the IS-weighted TD loss (eq. 23) or the C51 loss; the target-net copy."""
+
     lr: float = 1e-6
     adam_eps: float = 1.5e-4
-    max_grad_norm: float = 10.0  # 0 = no clipping
-    huber_delta: float = 0.0  # DDDQN only; 0 = squared TD error (eq. 23)
-    gamma: float = 0.99
-    n_step: int = 3
-    batch_size: int = 32
+    max_grad_norm: Optional[float] = 10.0  # None = no clipping
+    huber_delta: Optional[float] = None  # DDDQN only; None = squared TD error (eq. 23)
     target_update_period: int = 2000  # gradient updates between target-net copies
 
-    # ---- replay (modified PER, eq. 21-22 and 31) -----------------------------
+    def rules(self):
+        return [
+            (self.lr > 0, f"lr must be a positive finite number, got {self.lr}"),
+            (self.adam_eps > 0, f"adam_eps must be > 0, got {self.adam_eps}"),
+            (self.max_grad_norm is None or self.max_grad_norm > 0, f"max_grad_norm must be > 0 (None = off), got {self.max_grad_norm}"),
+            (self.huber_delta is None or self.huber_delta > 0, f"huber_delta must be > 0 (None = off), got {self.huber_delta}"),
+            (self.target_update_period >= 1, f"target_update_period must be >= 1, got {self.target_update_period}"),
+        ]
+
+
+@dataclasses.dataclass(frozen=True)
+class ReplayConfig(_Part):
+    """agents.replay: capacity, minibatch, n-step double-Q targets, modified PER (eq. 21-22, 31)."""
+
     buffer_size: int = 1_500_000  # transitions (time rows x num_envs); illegal ones share their state's row
-    priority: PriorityMode = "q_normalised"  # eq. 31 | plain |TD| | C51 cross-entropy | uniform
-    priority_alpha: float = 0.5
-    priority_beta0: float = 0.4  # IS exponent, annealed linearly to 1 over total_env_steps
-    priority_eps: float = 1e-3
-    per_scheme: PerScheme = "proportional"  # P ~ (signal + eps)^alpha | P ~ rank^-alpha (the paper, eq. 21)
+    batch_size: int = 32
+    n_step: int = 3
+    gamma: float = 0.99
+    priority: Literal["q_normalised", "td", "loss", "uniform"] = "q_normalised"  # eq. 31 | |TD| | C51 loss | none
+    alpha: float = 0.5
+    beta0: float = 0.4  # IS exponent, annealed linearly to 1 over total_env_steps
+    eps: float = 1e-3
+    scheme: Literal["proportional", "rank"] = "proportional"  # P ~ (signal + eps)^alpha | rank^-alpha (eq. 21)
     rank_every: int = 1000  # rank scheme: gradient updates between re-rankings (a full sort)
     q_floor: float = 0.1  # |Q| floor in the eq. 31 denominator (reward units)
-    belief_dtype: Literal["int8", "float16"] = "int8"  # stored log-odds (clipped to +-belief_clip)
-    belief_clip: float = 20.0
 
-    # ---- schedule ----------------------------------------------------------
+    def rules(self):
+        return [
+            (self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}"),
+            (self.batch_size <= self.buffer_size, f"batch_size={self.batch_size} exceeds buffer_size={self.buffer_size}"),
+            (self.n_step >= 1, f"n_step must be >= 1, got {self.n_step}"),
+            (0.0 <= self.gamma < 1.0, f"gamma must be in [0, 1), got {self.gamma}"),
+            (self.alpha >= 0, f"priority alpha must be >= 0, got {self.alpha}"),
+            (0 <= self.beta0 <= 1, f"priority beta0 must be in [0, 1], got {self.beta0}"),
+            (self.eps > 0, f"priority eps must be > 0, got {self.eps}"),
+            (not (self.scheme == "rank" and self.priority == "uniform"), "scheme='rank' needs a non-uniform priority"),
+            (self.rank_every >= 1, f"rank_every must be >= 1, got {self.rank_every}"),
+            (self.q_floor > 0, f"q_floor must be > 0, got {self.q_floor}"),
+        ]
+
+
+@dataclasses.dataclass(frozen=True)
+class ExplorationConfig(_Part):
+    """agents.exploration: eps = theta(t) / H(s) (eq. 30), theta decaying exponentially; or linear eps."""
+
+    mode: Literal["entropy", "linear", "none"] = "entropy"
+    theta0: Optional[float] = None  # None = the entropy of a fresh episode (X * Y * log 2): eps = 1 at the start
+    theta_final: float = 0.01  # theta reaches theta0 * theta_final at decay_steps
+    decay_steps: int = 5_000_000
+    eps_start: float = 1.0  # "linear" mode only
+    eps_final: float = 0.01
+    off_step: Optional[int] = 5_000_000  # eps = 0 (and noisy acting off) from this env step; None = never
+    noisy_acting_off: bool = True  # Rainbow: act with the mean weights once exploration is off
+
+    def rules(self):
+        return [
+            (self.theta0 is None or self.theta0 > 0, f"theta0 must be > 0 (None = fresh-map entropy), got {self.theta0}"),
+            (0 < self.theta_final <= 1, f"theta_final must be in (0, 1], got {self.theta_final}"),
+            (self.decay_steps >= 1, f"decay_steps must be >= 1, got {self.decay_steps}"),
+            (0 <= self.eps_final <= self.eps_start <= 1, "need 0 <= eps_final <= eps_start <= 1"),
+            (self.off_step is None or self.off_step >= 1, f"off_step must be >= 1 (None = never), got {self.off_step}"),
+        ]
+
+
+@dataclasses.dataclass(frozen=True)
+class ScheduleConfig(_Part):
+    """Timing. "env steps" count transitions summed over the `num_envs` parallel envs."""
+
     num_envs: int = 32
     total_env_steps: int = 10_000_000
     learning_starts: int = 20_000  # transitions in the buffer before the first update
     env_steps_per_update: int = 8  # replay ratio: one gradient update per this many env steps
-    iterations_per_chunk: int = 250  # env-batch steps per jitted chunk (one lax.scan)
-
-    # ---- exploration (eq. 30) ------------------------------------------------
-    exploration: ExplorationMode = "entropy"  # eps = theta / H(s), theta decays exponentially
-    theta0: float = 0.0  # 0 = X * Y * log 2, so eps = 1 on a fresh map
-    theta_final: float = 0.01  # theta reaches theta0 * theta_final at theta_decay_steps
-    theta_decay_steps: int = 5_000_000
-    eps_start: float = 1.0  # "linear" mode only
-    eps_final: float = 0.01
-    exploration_off_step: int = 5_000_000  # eps = 0 (and noisy acting off) from here; 0 = never
-    noisy_acting_off_with_exploration: bool = True
-
-    # ---- host loop -----------------------------------------------------------
-    eval_every_env_steps: int = 250_000  # 0 = no periodic evaluation
+    iterations_per_chunk: int = 250  # env-batch steps per host-loop chunk
+    eval_every_env_steps: Optional[int] = 250_000  # None = no periodic validation
     eval_episodes: int = 40  # one episode per validation map (repeats if fewer maps)
-    checkpoint_every_chunks: int = 10
+    checkpoint_every_chunks: Optional[int] = 10  # None = only at the end
     keep_checkpoints: int = 2
 
-    def __post_init__(self) -> None:
-        problems = []
-
-        def need(ok: bool, message: str) -> None:
-            if not ok:
-                problems.append(message)
-
-        need(self.env_preset in ("small", "large"), f"env_preset must be 'small' or 'large', got {self.env_preset!r}")
-        need(self.reward_l > 0, f"reward_l must be > 0, got {self.reward_l}")
-        need(self.reward_h > 0, f"reward_h must be > 0 (inf = no entropy reward), got {self.reward_h}")
-        need(self.max_steps >= 0, f"max_steps must be >= 0 (0 = preset), got {self.max_steps}")
-        need(self.train_start in ("random", "centre"), f"train_start must be random or centre, got {self.train_start!r}")
-        need(self.algorithm in ("rainbow", "dddqn"), f"algorithm must be 'rainbow' or 'dddqn', got {self.algorithm!r}")
-        need(self.torso in ("deep", "shallow"), f"torso must be 'deep' or 'shallow', got {self.torso!r}")
-        need(self.num_atoms >= 2, f"num_atoms must be >= 2, got {self.num_atoms}")
-        need(self.v_max > self.v_min, f"v_max must exceed v_min, got [{self.v_min}, {self.v_max}]")
-        need(self.sigma0 >= 0, f"sigma0 must be >= 0, got {self.sigma0}")
-        need(math.isfinite(self.lr) and self.lr > 0, f"lr must be a positive finite number, got {self.lr}")
-        need(self.adam_eps > 0, f"adam_eps must be > 0, got {self.adam_eps}")
-        need(self.max_grad_norm >= 0, f"max_grad_norm must be >= 0, got {self.max_grad_norm}")
-        need(self.huber_delta >= 0, f"huber_delta must be >= 0, got {self.huber_delta}")
-        need(0.0 <= self.gamma < 1.0, f"gamma must be in [0, 1), got {self.gamma}")
-        need(self.n_step >= 1, f"n_step must be >= 1, got {self.n_step}")
-        need(self.batch_size >= 1, f"batch_size must be >= 1, got {self.batch_size}")
-        need(self.target_update_period >= 1, f"target_update_period must be >= 1, got {self.target_update_period}")
-        need(self.num_envs >= 1, f"num_envs must be >= 1, got {self.num_envs}")
-        need(self.buffer_size >= self.num_envs * (self.n_step + 2),
-             f"buffer_size={self.buffer_size} must hold at least num_envs * (n_step + 2) = "
-             f"{self.num_envs * (self.n_step + 2)} transitions")
-        need(self.batch_size <= self.buffer_size, f"batch_size={self.batch_size} exceeds buffer_size={self.buffer_size}")
-        need(self.priority in ("q_normalised", "td", "loss", "uniform"),
-             f"priority must be q_normalised, td, loss or uniform, got {self.priority!r}")
-        need(not (self.priority == "loss" and self.algorithm == "dddqn"), "priority='loss' needs algorithm='rainbow'")
-        need(self.priority_alpha >= 0, f"priority_alpha must be >= 0, got {self.priority_alpha}")
-        need(0 <= self.priority_beta0 <= 1, f"priority_beta0 must be in [0, 1], got {self.priority_beta0}")
-        need(self.priority_eps > 0, f"priority_eps must be > 0, got {self.priority_eps}")
-        need(self.per_scheme in ("proportional", "rank"),
-             f"per_scheme must be proportional or rank, got {self.per_scheme!r}")
-        need(not (self.per_scheme == "rank" and self.priority == "uniform"),
-             "per_scheme='rank' needs a non-uniform priority")
-        need(self.rank_every >= 1, f"rank_every must be >= 1, got {self.rank_every}")
-        need(self.q_floor > 0, f"q_floor must be > 0, got {self.q_floor}")
-        need(self.belief_dtype in ("int8", "float16"), f"belief_dtype must be int8 or float16, got {self.belief_dtype!r}")
-        need(self.belief_clip > 0, f"belief_clip must be > 0, got {self.belief_clip}")
-        need(self.total_env_steps >= 1, f"total_env_steps must be >= 1, got {self.total_env_steps}")
-        need(self.learning_starts >= self.batch_size,
-             f"learning_starts={self.learning_starts} must be >= batch_size={self.batch_size}")
-        need(self.learning_starts <= self.buffer_size,
-             f"learning_starts={self.learning_starts} exceeds buffer_size={self.buffer_size}")
-        need(self.env_steps_per_update >= 1, f"env_steps_per_update must be >= 1, got {self.env_steps_per_update}")
-        if self.env_steps_per_update >= 1 and self.num_envs >= 1:
-            a, b = self.num_envs, self.env_steps_per_update
-            need(a % b == 0 or b % a == 0,
-                 f"num_envs={a} and env_steps_per_update={b} must divide one another")
-        need(self.iterations_per_chunk >= 1, f"iterations_per_chunk must be >= 1, got {self.iterations_per_chunk}")
-        if self.env_steps_per_update >= 1 and self.num_envs >= 1 and self.iterations_per_chunk >= 1:
-            k = max(1, self.env_steps_per_update // self.num_envs)
-            need(self.iterations_per_chunk % k == 0,
-                 f"iterations_per_chunk={self.iterations_per_chunk} must be a multiple of "
-                 f"env_steps_per_update // num_envs = {k}")
-        need(self.exploration in ("entropy", "linear", "none"),
-             f"exploration must be entropy, linear or none, got {self.exploration!r}")
-        need(self.theta0 >= 0, f"theta0 must be >= 0 (0 = X*Y*log 2), got {self.theta0}")
-        need(0 < self.theta_final <= 1, f"theta_final must be in (0, 1], got {self.theta_final}")
-        need(self.theta_decay_steps >= 1, f"theta_decay_steps must be >= 1, got {self.theta_decay_steps}")
-        need(0 <= self.eps_final <= self.eps_start <= 1, "need 0 <= eps_final <= eps_start <= 1")
-        need(self.exploration_off_step >= 0, f"exploration_off_step must be >= 0 (0 = never), got {self.exploration_off_step}")
-        need(self.eval_every_env_steps >= 0, "eval_every_env_steps must be >= 0")
-        need(self.eval_episodes >= 1, f"eval_episodes must be >= 1, got {self.eval_episodes}")
-        need(self.checkpoint_every_chunks >= 0, "checkpoint_every_chunks must be >= 0 (0 = only at the end)")
-        need(self.keep_checkpoints >= 1, "keep_checkpoints must be >= 1")
-        if not problems:
-            try:
-                self.env_params()
-            except ValueError as error:
-                problems.append(str(error))
-        if problems:
-            raise ValueError(f"invalid TrainConfig {self.name!r}: " + "; ".join(problems))
-
-    # ---- derived -----------------------------------------------------------
-    @property
-    def distributional(self) -> bool:
-        return self.algorithm == "rainbow"
-
-    @property
-    def noisy(self) -> bool:
-        return self.algorithm == "rainbow"
-
-    @property
-    def buffer_rows(self) -> int:
-        """Time rows of the replay ring; each row holds one step of every env."""
-        return self.buffer_size // self.num_envs
+    def rules(self):
+        a, b = self.num_envs, self.env_steps_per_update
+        k = max(1, b // a) if a >= 1 and b >= 1 else 1
+        return [
+            (a >= 1, f"num_envs must be >= 1, got {a}"),
+            (self.total_env_steps >= 1, f"total_env_steps must be >= 1, got {self.total_env_steps}"),
+            (b >= 1, f"env_steps_per_update must be >= 1, got {b}"),
+            (a < 1 or b < 1 or a % b == 0 or b % a == 0, f"num_envs={a} and env_steps_per_update={b} must divide one another"),
+            (self.iterations_per_chunk >= 1, f"iterations_per_chunk must be >= 1, got {self.iterations_per_chunk}"),
+            (self.iterations_per_chunk % k == 0,
+             f"iterations_per_chunk={self.iterations_per_chunk} must be a multiple of env_steps_per_update // num_envs = {k}"),
+            (self.eval_every_env_steps is None or self.eval_every_env_steps >= 1, "eval_every_env_steps must be >= 1 (None = off)"),
+            (self.eval_episodes >= 1, f"eval_episodes must be >= 1, got {self.eval_episodes}"),
+            (self.checkpoint_every_chunks is None or self.checkpoint_every_chunks >= 1,
+             "checkpoint_every_chunks must be >= 1 (None = only at the end)"),
+            (self.keep_checkpoints >= 1, "keep_checkpoints must be >= 1"),
+        ]
 
     @property
     def updates_per_iteration(self) -> int:
@@ -214,25 +293,55 @@ class TrainConfig:
         """Chunks needed to reach total_env_steps (the last one may overshoot)."""
         return -(-self.total_env_steps // self.env_steps_per_chunk)
 
-    def env_params(self) -> EnvParams:
-        """The training env: the preset with this config's rewards, horizon and collision mode."""
-        overrides: dict[str, Any] = dict(
-            reward_l=self.reward_l,
-            reward_h=self.reward_h,
-            collision_mode="forbid" if self.collision_free else "terminate",
-            start=self.train_start,
-        )
-        if self.max_steps:
-            overrides["max_steps"] = self.max_steps
-        return EnvParams.preset(self.env_preset, **overrides)
 
-    def eval_env_params(self) -> EnvParams:
-        """Validation protocol (section 5): start at the map centre, collisions forbidden."""
-        return dataclasses.replace(self.env_params(), collision_mode="forbid", start="centre")
+PARTS: dict[str, type] = dict(env=EnvConfig, network=NetworkConfig, optimiser=OptimiserConfig,
+                              replay=ReplayConfig, exploration=ExplorationConfig, schedule=ScheduleConfig)
 
-    def theta_start(self) -> float:
-        x, y, _ = self.env_params().grid_shape
-        return self.theta0 if self.theta0 > 0 else x * y * math.log(2.0)
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on: a name, a seed and the six parts (module docstring)."""
+
+    name: str = "custom"
+    seed: int = 0
+    env: EnvConfig = EnvConfig()
+    network: NetworkConfig = NetworkConfig()
+    optimiser: OptimiserConfig = OptimiserConfig()
+    replay: ReplayConfig = ReplayConfig()
+    exploration: ExplorationConfig = ExplorationConfig()
+    schedule: ScheduleConfig = ScheduleConfig()
+
+    def __post_init__(self) -> None:
+        problems = [p for p in (_type_problem("name", self.name, str, False), _type_problem("seed", self.seed, int, False)) if p]
+        for part, cls in PARTS.items():
+            if not isinstance(getattr(self, part), cls):
+                problems.append(f"{part} must be a {cls.__name__}, got {getattr(self, part)!r}")
+        if problems:
+            raise ValueError(f"invalid TrainConfig {self.name!r}: " + "; ".join(problems))
+        env, replay, schedule = self.env, self.replay, self.schedule
+        rules = [
+            (replay.buffer_size >= schedule.num_envs * (replay.n_step + 2),
+             f"buffer_size={replay.buffer_size} must hold at least num_envs * (n_step + 2) = "
+             f"{schedule.num_envs * (replay.n_step + 2)} transitions"),
+            (not (replay.priority == "loss" and not self.network.rainbow), "priority='loss' needs algorithm='rainbow'"),
+            (schedule.learning_starts >= replay.batch_size,
+             f"learning_starts={schedule.learning_starts} must be >= batch_size={replay.batch_size}"),
+            (schedule.learning_starts <= replay.buffer_size,
+             f"learning_starts={schedule.learning_starts} exceeds buffer_size={replay.buffer_size}"),
+        ]
+        problems = [message for ok, message in rules if not ok]
+        if not problems and env.kind == "mapping":
+            try:
+                env.params()
+            except ValueError as error:
+                problems.append(str(error))
+        if problems:
+            raise ValueError(f"invalid TrainConfig {self.name!r}: " + "; ".join(problems))
+
+    @property
+    def buffer_rows(self) -> int:
+        """Time rows of the replay ring; each row holds one step of every env."""
+        return self.replay.buffer_size // self.schedule.num_envs
 
     # ---- (de)serialisation ---------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -243,11 +352,30 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown TrainConfig field(s): {', '.join(unknown)}")
-        return cls(**data)
+        """A config from `to_dict` output, or from the flat dict of an older run (`LEGACY_FIELDS`).
+
+        Every problem (unknown fields, wrong types, broken rules) in one ValueError.
+        """
+        data = dict(data)
+        if not any(isinstance(data.get(part), dict) for part in PARTS):
+            data = from_legacy(data)
+        unknown = sorted(set(data) - {"name", "seed", *PARTS})
+        problems = [f"unknown TrainConfig field(s): {', '.join(unknown)}"] if unknown else []
+        parts = {}
+        for part, part_cls in PARTS.items():
+            fields = dict(data.get(part, {}))
+            known = {f.name for f in dataclasses.fields(part_cls)}
+            bad = sorted(set(fields) - known)
+            if bad:
+                problems.append(f"unknown {part} field(s): {', '.join(bad)}")
+                continue
+            try:
+                parts[part] = part_cls(**fields)
+            except ValueError as error:
+                problems.append(f"{part}: {error}")
+        if problems:
+            raise ValueError(f"invalid TrainConfig {data.get('name', 'custom')!r}: " + "; ".join(problems))
+        return cls(name=data.get("name", "custom"), seed=data.get("seed", 0), **parts)
 
     @classmethod
     def from_json(cls, text: str) -> "TrainConfig":
@@ -255,167 +383,49 @@ class TrainConfig:
 
 
 # ---------------------------------------------------------------------------
-# Presets
+# Configs saved before the parts existed (one flat dataclass, 0 meaning "off")
 # ---------------------------------------------------------------------------
 
-# Shared by the paper's runs: 10M steps, theta decaying over 5M, a 1.5M rank-based PER buffer.
-_PAPER_COMMON = dict(
-    collision_free=False,
-    total_env_steps=10_000_000,
-    theta_decay_steps=5_000_000,
-    buffer_size=1_500_000,
-    num_envs=8,
-    batch_size=32,
-    env_steps_per_update=4,
-    learning_starts=50_000,
-    target_update_period=8000,
-    per_scheme="rank",
-)
-
-_PAPER_RAINBOW = dict(
-    _PAPER_COMMON,
-    algorithm="rainbow",
-    env_preset="large",
-    torso="deep",
-    reward_l=1.0,
-    reward_h=25.0,
-    lr=1e-6,
-    exploration_off_step=5_000_000,
-)
-
-PRESETS: dict[str, dict[str, Any]] = {
-    # Section 5.1: DDDQN on the small map, l = 10, h = 100, Adam 1e-7, 800 steps.
-    "dddqn_small": dict(
-        _PAPER_COMMON,
-        algorithm="dddqn",
-        env_preset="small",
-        torso="shallow",
-        reward_l=10.0,
-        reward_h=100.0,
-        lr=1e-7,
-        n_step=1,
-        priority="q_normalised",
-        exploration_off_step=0,  # 0 = never switched off
-    ),
-    # Section 5.2 / Table 1 (large map, l = 1). The base run is h = 25 with collisions terminal.
-    "rainbow_large": dict(_PAPER_RAINBOW),
-    "rainbow_large_no_entropy": {**_PAPER_RAINBOW, "reward_h": math.inf},
-    "rainbow_large_h10": {**_PAPER_RAINBOW, "reward_h": 10.0},
-    "rainbow_large_h100": {**_PAPER_RAINBOW, "reward_h": 100.0},
-    "rainbow_large_shallow": {**_PAPER_RAINBOW, "reward_h": 100.0, "torso": "shallow"},
-    "rainbow_large_collision_free": {**_PAPER_RAINBOW, "reward_h": 25.0, "collision_free": True},
-    # Learns fast on a 2-core CPU: large env, collision-free, shallow torso, many envs, big lr.
-    "cpu": dict(
-        algorithm="rainbow",
-        env_preset="large",
-        torso="shallow",
-        reward_l=1.0,
-        reward_h=25.0,
-        collision_free=True,
-        lr=2.5e-4,
-        adam_eps=1.5e-4,
-        n_step=3,
-        gamma=0.97,
-        v_min=-5.0,
-        v_max=35.0,
-        batch_size=64,
-        num_envs=32,
-        env_steps_per_update=16,
-        buffer_size=160_000,
-        learning_starts=10_000,
-        target_update_period=1000,
-        total_env_steps=960_000,  # about 40 minutes at ~400 env steps/s on 2 cores
-        theta_decay_steps=480_000,
-        theta_final=0.02,
-        exploration_off_step=768_000,
-        iterations_per_chunk=250,
-        eval_every_env_steps=100_000,
-        checkpoint_every_chunks=10,
-    ),
-    # A few seconds of training: tests and smoke runs.
-    "tiny": dict(
-        algorithm="rainbow",
-        env_preset="large",
-        torso="shallow",
-        collision_free=True,
-        lr=1e-3,
-        batch_size=16,
-        num_envs=4,
-        n_step=3,
-        buffer_size=2_000,
-        learning_starts=64,
-        env_steps_per_update=4,
-        target_update_period=50,
-        total_env_steps=4_000,
-        theta_decay_steps=2_000,
-        exploration_off_step=3_000,
-        iterations_per_chunk=50,
-        eval_every_env_steps=0,
-        eval_episodes=2,
-        checkpoint_every_chunks=1,
-    ),
+# old flat name -> (part, new name)
+LEGACY_FIELDS: dict[str, tuple[str, str]] = {
+    "env_preset": ("env", "preset"), "reward_l": ("env", "reward_l"), "reward_h": ("env", "reward_h"),
+    "max_steps": ("env", "max_steps"), "collision_free": ("env", "collision_free"),
+    "train_start": ("env", "train_start"), "belief_dtype": ("env", "belief_dtype"),
+    "belief_clip": ("env", "belief_clip"),
+    "algorithm": ("network", "algorithm"), "torso": ("network", "torso"), "dueling": ("network", "dueling"),
+    "num_atoms": ("network", "num_atoms"), "v_min": ("network", "v_min"), "v_max": ("network", "v_max"),
+    "sigma0": ("network", "sigma0"),
+    "lr": ("optimiser", "lr"), "adam_eps": ("optimiser", "adam_eps"), "max_grad_norm": ("optimiser", "max_grad_norm"),
+    "huber_delta": ("optimiser", "huber_delta"), "target_update_period": ("optimiser", "target_update_period"),
+    "gamma": ("replay", "gamma"), "n_step": ("replay", "n_step"), "batch_size": ("replay", "batch_size"),
+    "buffer_size": ("replay", "buffer_size"), "priority": ("replay", "priority"),
+    "priority_alpha": ("replay", "alpha"), "priority_beta0": ("replay", "beta0"), "priority_eps": ("replay", "eps"),
+    "per_scheme": ("replay", "scheme"), "rank_every": ("replay", "rank_every"), "q_floor": ("replay", "q_floor"),
+    "num_envs": ("schedule", "num_envs"), "total_env_steps": ("schedule", "total_env_steps"),
+    "learning_starts": ("schedule", "learning_starts"), "env_steps_per_update": ("schedule", "env_steps_per_update"),
+    "iterations_per_chunk": ("schedule", "iterations_per_chunk"),
+    "eval_every_env_steps": ("schedule", "eval_every_env_steps"), "eval_episodes": ("schedule", "eval_episodes"),
+    "checkpoint_every_chunks": ("schedule", "checkpoint_every_chunks"), "keep_checkpoints": ("schedule", "keep_checkpoints"),
+    "exploration": ("exploration", "mode"), "theta0": ("exploration", "theta0"),
+    "theta_final": ("exploration", "theta_final"), "theta_decay_steps": ("exploration", "decay_steps"),
+    "eps_start": ("exploration", "eps_start"), "eps_final": ("exploration", "eps_final"),
+    "exploration_off_step": ("exploration", "off_step"),
+    "noisy_acting_off_with_exploration": ("exploration", "noisy_acting_off"),
 }
+# Old fields where 0 meant "off" / "the preset's": None now.
+LEGACY_ZERO_IS_NONE = {"max_steps", "max_grad_norm", "huber_delta", "theta0", "exploration_off_step",
+                        "eval_every_env_steps", "checkpoint_every_chunks"}
 
 
-def get_config(name: str, **overrides: Any) -> TrainConfig:
-    """The preset `name` with field overrides. Unknown names / fields raise ValueError."""
-    if name not in PRESETS:
-        raise ValueError(f"unknown config {name!r}; choose one of: {', '.join(sorted(PRESETS))}")
-    fields = {**PRESETS[name], "name": name}
-    unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(TrainConfig)})
-    if unknown:
-        raise ValueError(f"unknown TrainConfig field(s): {', '.join(unknown)}")
-    return TrainConfig(**{**fields, **overrides})
-
-
-# ---------------------------------------------------------------------------
-# `--set key=value` parsing
-# ---------------------------------------------------------------------------
-
-
-def _parse_value(field: dataclasses.Field, text: str) -> Any:
-    """Parse `text` as the type of `field` (bool, int, float, str, Literal)."""
-    hints = typing.get_type_hints(TrainConfig)
-    kind = hints[field.name]
-    origin = typing.get_origin(kind)
-    if origin is Literal:
-        choices = typing.get_args(kind)
-        if text not in choices:
-            raise ValueError(f"{field.name} must be one of {', '.join(map(str, choices))}, got {text!r}")
-        return text
-    if kind is bool:
-        lowered = text.strip().lower()
-        if lowered in ("1", "true", "yes", "on"):
-            return True
-        if lowered in ("0", "false", "no", "off"):
-            return False
-        raise ValueError(f"{field.name} expects a boolean (true/false), got {text!r}")
-    if kind is int:
-        try:
-            value = float(text.replace("_", ""))
-        except ValueError:
-            raise ValueError(f"{field.name} expects an integer, got {text!r}") from None
-        if not value.is_integer():
-            raise ValueError(f"{field.name} expects an integer, got {text!r}")
-        return int(value)
-    if kind is float:
-        try:
-            return float(text.replace("_", ""))  # accepts inf, 1e-4
-        except ValueError:
-            raise ValueError(f"{field.name} expects a number, got {text!r}") from None
-    return text
-
-
-def apply_overrides(config: TrainConfig, assignments: list[str] | tuple[str, ...]) -> TrainConfig:
-    """Apply `key=value` strings (the CLI's `--set`) to `config`; validates the result."""
-    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
-    updates: dict[str, Any] = {}
-    for assignment in assignments:
-        if "=" not in assignment:
-            raise ValueError(f"--set expects key=value, got {assignment!r}")
-        key, text = assignment.split("=", 1)
-        key = key.strip()
-        if key not in fields:
-            raise ValueError(f"unknown config field {key!r}; known: {', '.join(sorted(fields))}")
-        updates[key] = _parse_value(fields[key], text.strip())
-    return dataclasses.replace(config, **updates)
+def from_legacy(flat: dict[str, Any]) -> dict[str, Any]:
+    """The grouped dict of an old flat config dict (unknown names are kept, for the error message)."""
+    grouped: dict[str, Any] = {part: {} for part in PARTS}
+    for name, value in flat.items():
+        if name in ("name", "seed"):
+            grouped[name] = value
+        elif name in LEGACY_FIELDS:
+            part, new = LEGACY_FIELDS[name]
+            grouped[part][new] = None if (name in LEGACY_ZERO_IS_NONE and value == 0) else value
+        else:
+            grouped[name] = value
+    return grouped

@@ -77,18 +77,24 @@ def weighted_td_loss(td_error: Array, weights: Array, huber_delta: float | None 
     return jnp.mean(jax.lax.stop_gradient(weights) * per_item)
 
 
-def q_normalised_td_error(td_error: Array, q_sa: Array, q_floor: float = 1e-2) -> Array:
-    """Eq. 31: delta_N = delta / Q(s, a), the priority signal of the modified PER.
+def priority_signal(priority: str, td_error: Array, q_sa: Array, item_loss: Array, q_floor: float) -> Array:
+    """(B,) raw PER priority signal >= 0 of each item, no gradient.
 
-    The denominator is max(|Q(s, a)|, q_floor): using |Q| keeps the sign of
-    delta (priorities use |delta_N| anyway) and the floor (in reward units)
-    avoids blowing up when Q ~ 0, e.g. at the start of training or near the
-    end of an episode. Raise `q_floor` to about the smallest |Q| that is
-    meaningful for the reward scale.
-
-    td_error (B,), q_sa (B,) -> (B,), no gradient.
+    "q_normalised" (eq. 31): |delta_N| = |delta| / max(|Q(s, a)|, q_floor), the
+    modified PER's signal; the floor (reward units) avoids blowing up when
+    Q ~ 0 (start of training, end of an episode). "td": |delta|. "loss": the
+    per-item loss (the C51 cross-entropy). "uniform": ones.
+    td_error, q_sa, item_loss (B,) -> (B,).
     """
-    return jax.lax.stop_gradient(td_error / jnp.maximum(jnp.abs(q_sa), q_floor))
+    if priority == "q_normalised":
+        signal = jnp.abs(td_error) / jnp.maximum(jnp.abs(q_sa), q_floor)
+    elif priority == "td":
+        signal = jnp.abs(td_error)
+    elif priority == "loss":
+        signal = item_loss
+    else:
+        signal = jnp.ones_like(td_error)
+    return jax.lax.stop_gradient(signal)
 
 
 # ---------------------------------------------------------------------------
@@ -169,3 +175,38 @@ def categorical_double_q(
     q_sa = jnp.sum(jnp.exp(log_probs) * support, axis=-1)
     target_q = jax.lax.stop_gradient(r_t + discount_t * jnp.sum(target_probs * support, axis=-1))
     return CategoricalTDResult(loss=loss, q_sa=q_sa, target_q=target_q)
+
+
+# ---------------------------------------------------------------------------
+# The learner's loss on a replay batch
+# ---------------------------------------------------------------------------
+
+
+def q_learning_loss(out, next_online_q: Array, next_target, batch, support: Array, rainbow: bool,
+                    huber_delta: float | None) -> tuple[Array, tuple[Array, Array, Array]]:
+    """The IS-weighted double-Q loss of a minibatch: C51 (Rainbow) or eq. 23 (DDDQN).
+
+    Args:
+      out: online `QNetworkOutput` at s (q_values (B, A), logits (B, A, N) or None).
+      next_online_q: (B, A) online Q at s' (action selection).
+      next_target: target-net `QNetworkOutput` at s'.
+      batch: `agents.replay.Batch` (action, ret, discount, weight (B,)).
+      support: (N,) C51 atoms (unused for DDDQN).
+    Returns:
+      (loss, (q_sa, td_error, item_loss)), all (B,) and free of gradients
+      but the loss: the sum of w_i * item loss over the batch / B.
+    """
+    batch_size = batch.action.shape[0]
+    if rainbow:
+        res = categorical_double_q(out.logits, batch.action, batch.ret, batch.discount,
+                                   next_target.logits, next_online_q, support)
+        loss = jnp.sum(batch.weight * res.loss) / batch_size
+        q_sa, td, item_loss = res.q_sa, res.target_q - res.q_sa, res.loss
+    else:
+        td, _ = double_q_td_error(out.q_values, batch.action, batch.ret, batch.discount,
+                                  next_online_q, next_target.q_values)
+        loss = weighted_td_loss(td, batch.weight, huber_delta)
+        q_sa = _select(out.q_values, batch.action)
+        item_loss = jnp.square(td)
+    stop = jax.lax.stop_gradient
+    return loss, (stop(q_sa), stop(td), stop(item_loss))

@@ -30,7 +30,7 @@ weights only, so the output is deterministic.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import flax.linen as nn
 import jax
@@ -198,7 +198,7 @@ class DeepTorso(nn.Module):
     stride-2 3x3 stem still sees every input cell (overlapping windows), so
     pose channels are mixed with the maps in the first layer, as section 4
     asks. Measured: ~2x the shallow net's update time, ~1.7x its acting
-    time (experiments/bench_replay.py).
+    time (`python -m experiments.bench_train`).
     """
 
     stage_channels: Sequence[int] = (16, 32, 64)
@@ -297,3 +297,32 @@ class QNetwork(nn.Module):
         support = categorical_support(self.num_atoms, self.v_min, self.v_max)
         q_values = jnp.sum(jax.nn.softmax(out, axis=-1) * support, axis=-1)
         return QNetworkOutput(q_values=q_values, logits=out)
+
+
+# ---------------------------------------------------------------------------
+# From the config
+# ---------------------------------------------------------------------------
+
+
+def make_network(config, num_actions: int) -> QNetwork:
+    """The QNetwork of a `agents.config.NetworkConfig` for an env with `num_actions` actions."""
+    return QNetwork(
+        num_actions=num_actions,
+        torso=config.torso,
+        dueling=config.dueling,
+        distributional=config.rainbow,
+        noisy=config.rainbow,
+        num_atoms=config.num_atoms,
+        v_min=config.v_min,
+        v_max=config.v_max,
+        sigma0=config.sigma0,
+    )
+
+
+def observation_transform(config) -> Callable[[Array], Array]:
+    """obs (B, *obs_shape) -> network input: the one place the env's observation becomes the net's input.
+
+    The identity: the networks read the env's observation as it is.
+    """
+    del config
+    return lambda obs: obs

@@ -1,66 +1,59 @@
-"""Replay memory in device arrays: storage, sum-tree PER, rank-based PER, n-step returns.
+"""The replay memory the learner uses: compact rows, PER (sum tree or rank), n-step targets, IS weights.
 
-Everything is functional (state in, state out) and jittable; capacities,
-batch sizes and tree depths are static (read from array shapes), all
-randomness comes from explicit jax.random keys.
+    fns = make_replay(config, env)
+    replay = fns.init()                                       # empty
+    replay = fns.store(replay, env_state, reward, terminated, truncated, info)   # one row: every env's step
+    batch = fns.sample(key, replay, beta)                     # PER minibatch with n-step targets
+    replay = fns.update(replay, batch, signal)                # new priorities from |delta| (eq. 31)
+    replay = fns.rerank(replay)                               # rank scheme: leaves <- rank^-alpha (eq. 21)
 
-Performance note: call the add / update functions inside the trainer's
-jitted `lax.scan` (or a jitted step with the state donated,
-`jax.jit(..., donate_argnums=0)`); then XLA updates the buffers in place.
-A jitted call that neither scans nor donates copies the whole buffer.
+Rows (`Rows`): one row per iteration, one column per env. A row stores the
+*state* s_t compactly (`env.compact`, e.g. quantised belief log-odds, map id
+and pose; the observation is rebuilt by `env.expand`) with the action
+actually taken, reward, terminated/truncated flags and, in collision-free
+training, the illegal action that was requested (Figure 9): each row holds
+two sampleable transitions, the illegal one (s, a_illegal, r = -1, terminal)
+and the legal one (s, a_taken, r, s'), sharing the stored state.
 
-Pieces:
+PER: the 2 transitions of every (row, env) are the slots of one sum tree
+(`sum_tree_*`, sampled stratified). "proportional" keeps p^alpha in the
+leaves, p = (signal + eps), updated after every gradient step; "rank" (the
+paper, eq. 21) keeps rank^-alpha of the latest signal, re-ranked every
+`rank_every` updates. IS weights (eq. 22): w_i = (N P(i))^-beta normalised by
+the batch max (as in Dopamine), so w <= 1.
 
-* `Storage` - fixed-capacity circular storage of any pytree of arrays.
-* Proportional PER (Schaul et al. 2016) - `PrioritizedReplay`, a sum tree
-  kept in one array; `per_init`, `per_add`, `per_sample`, `per_update`.
-* Rank-based PER (the paper, eq. 21: p_i = 1/rank(i)^alpha) -
-  `RankReplay`; `rank_init`, `rank_add`, `rank_sample`, `rank_update`,
-  `rank_rerank`, `rank_maybe_rerank`; `rank_leaf_values` turns |delta| into
-  rank^-alpha priorities for a sum tree (`sum_tree_build`) when the
-  sampleable slots are not one contiguous ring (the trainer's layout).
-* n-step returns - `n_step_return` (pure function of a window) and the
-  per-env ring `NStepRing` (`nstep_init`, `nstep_push`, `nstep_emit`).
-* `bytes_per_item`, `linear_schedule` (for the IS exponent beta).
+Timeouts are not terminal: a truncated episode's transitions bootstrap. The
+final state of a truncated episode is not stored (the row after it holds the
+next episode's first state), so its last transition is never sampled and the
+n-step returns before it are cut short to bootstrap at the last stored state.
 
-Importance-sampling weights (eq. 22): w_i = (1 / (N P(i)))^beta with N the
-current number of stored items, normalised by the largest w in the sampled
-batch (as in Dopamine), so w <= 1.
+Performance: everything is functional and jittable; call it inside a jitted
+step with the state donated, so XLA updates the buffers in place.
 """
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+import functools
+import math
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
+from agents.config import TrainConfig
+
 Array = jax.Array
-PyTree = Any
 
 
 # ---------------------------------------------------------------------------
-# Helpers
+# PER primitives: sum tree, rank priorities, IS weights, deterministic scatters
 # ---------------------------------------------------------------------------
 
 
-def bytes_per_item(example_item: PyTree) -> int:
-    """Bytes one stored item takes, summed over the leaves of `example_item`.
-
-    `example_item` is one item (no batch axis): arrays or anything with
-    `.shape` and `.dtype` (e.g. jax.ShapeDtypeStruct). Priority bookkeeping
-    comes on top: sum-tree PER adds 2 * next_pow2(capacity) * 4 bytes
-    (about 8-11 bytes per item), rank-based PER 12 bytes per item.
-    """
-    return int(sum(np.prod(x.shape, dtype=np.int64) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(example_item)))
-
-
-def linear_schedule(step: Array | int, start: float, end: float, num_steps: int) -> Array:
-    """start -> end linearly over `num_steps`, then constant (e.g. PER beta0 -> 1)."""
-    fraction = jnp.clip(jnp.asarray(step, jnp.float32) / num_steps, 0.0, 1.0)
-    return start + fraction * (end - start)
+def num_leaves_for(num_slots: int) -> int:
+    """Leaves of a sum tree over `num_slots` slots: the next power of two."""
+    return 1 << max(0, int(num_slots - 1).bit_length())
 
 
 def set_last_wins(array: Array, indices: Array, values: Array) -> Array:
@@ -95,109 +88,6 @@ def importance_weights(probabilities: Array, size: Array, beta: Array | float) -
     weights = (size * probabilities) ** (-beta)
     return weights / jnp.max(weights)
 
-
-# ---------------------------------------------------------------------------
-# Storage
-# ---------------------------------------------------------------------------
-
-
-class Storage(struct.PyTreeNode):
-    """Circular storage of `capacity` items of a fixed pytree structure.
-
-    items: pytree, every leaf (capacity, ...).
-    next_index: () int32, slot the next item goes to.
-    size: () int32, number of valid items (saturates at capacity).
-    """
-
-    items: PyTree
-    next_index: Array
-    size: Array
-
-    @property
-    def capacity(self) -> int:
-        return jax.tree.leaves(self.items)[0].shape[0]
-
-
-def storage_init(example_item: PyTree, capacity: int) -> Storage:
-    """Zero-filled storage for `capacity` copies of `example_item` (one item, no batch axis)."""
-    items = jax.tree.map(lambda x: jnp.zeros((capacity,) + tuple(x.shape), x.dtype), example_item)
-    return Storage(items=items, next_index=jnp.zeros((), jnp.int32), size=jnp.zeros((), jnp.int32))
-
-
-def storage_add(storage: Storage, batch: PyTree) -> tuple[Storage, Array]:
-    """Write a batch of B items (leaves (B, ...)) at the next B slots, wrapping around.
-
-    Requires B <= capacity. Returns (new storage, slot indices (B,) int32).
-    """
-    capacity = storage.capacity
-    batch_size = jax.tree.leaves(batch)[0].shape[0]
-    indices = (storage.next_index + jnp.arange(batch_size, dtype=jnp.int32)) % capacity
-    items = jax.tree.map(lambda buf, x: buf.at[indices].set(x.astype(buf.dtype)), storage.items, batch)
-    return (
-        Storage(
-            items=items,
-            next_index=(storage.next_index + batch_size) % capacity,
-            size=jnp.minimum(storage.size + batch_size, capacity),
-        ),
-        indices,
-    )
-
-
-def storage_get(storage: Storage, indices: Array) -> PyTree:
-    """Gather items at `indices` (B,) -> pytree with leaves (B, ...)."""
-    return jax.tree.map(lambda buf: buf[indices], storage.items)
-
-
-class ReplaySample(NamedTuple):
-    """A sampled minibatch.
-
-    indices: (B,) int32 slots (pass them back to the priority update).
-    items: pytree with leaves (B, ...).
-    probabilities: (B,) float32 sampling probability P(i) of each slot.
-    weights: (B,) float32 normalised importance weights (eq. 22), max 1.
-    """
-
-    indices: Array
-    items: PyTree
-    probabilities: Array
-    weights: Array
-
-
-# ---------------------------------------------------------------------------
-# Proportional PER with a sum tree
-# ---------------------------------------------------------------------------
-
-
-class PrioritizedReplay(struct.PyTreeNode):
-    """Proportional PER: P(i) = p_i^alpha / sum_k p_k^alpha (eq. 21).
-
-    tree: (2 L,) float32 sum tree, L = next power of two >= capacity. Node 1
-      is the root, node k has children 2k and 2k+1, leaf of slot i is node
-      L + i and holds p_i^alpha (0 for empty slots and padding). Node 0 is
-      unused. Every internal node is always recomputed as the float32 sum of
-      its two children (never updated by adding deltas), so there is no
-      drift: the root equals a fresh tree-sum of the leaves after any number
-      of updates.
-    max_priority: () float32, largest p^alpha seen; new items get it.
-    """
-
-    storage: Storage
-    tree: Array
-    max_priority: Array
-
-    @property
-    def num_leaves(self) -> int:
-        return self.tree.shape[0] // 2
-
-
-def per_init(example_item: PyTree, capacity: int) -> PrioritizedReplay:
-    """Empty proportional PER for `capacity` items shaped like `example_item`."""
-    num_leaves = 1 << max(0, int(capacity - 1).bit_length())
-    return PrioritizedReplay(
-        storage=storage_init(example_item, capacity),
-        tree=jnp.zeros((2 * num_leaves,), jnp.float32),
-        max_priority=jnp.ones((), jnp.float32),
-    )
 
 
 def sum_tree_set(tree: Array, slots: Array, leaf_values: Array) -> Array:
@@ -275,145 +165,6 @@ def sum_tree_sample(tree: Array, key: Array, batch_size: int) -> tuple[Array, Ar
     return nodes - num_leaves, mass / root
 
 
-def per_add(replay: PrioritizedReplay, batch: PyTree) -> PrioritizedReplay:
-    """Insert B items (leaves (B, ...)) with the current max priority."""
-    storage, slots = storage_add(replay.storage, batch)
-    priorities = jnp.full(slots.shape, replay.max_priority)
-    return replay.replace(storage=storage, tree=sum_tree_set(replay.tree, slots, priorities))
-
-
-def per_sample(replay: PrioritizedReplay, key: Array, batch_size: int, beta: Array | float) -> ReplaySample:
-    """Sample `batch_size` items proportionally to priority, with IS weights.
-
-    The buffer must hold at least one item. `batch_size` must be static.
-    """
-    slots, probabilities = sum_tree_sample(replay.tree, key, batch_size)
-    return ReplaySample(
-        indices=slots,
-        items=storage_get(replay.storage, slots),
-        probabilities=probabilities,
-        weights=importance_weights(probabilities, replay.storage.size, beta),
-    )
-
-
-def per_update(
-    replay: PrioritizedReplay,
-    indices: Array,
-    priorities: Array,
-    alpha: float = 0.6,
-    eps: float = 1e-6,
-) -> PrioritizedReplay:
-    """Set the priority of slots `indices` (B,) to (priorities + eps)^alpha.
-
-    `priorities` (B,) >= 0 are raw priorities, e.g. |TD error|, |delta_N| of
-    eq. 31, or the C51 cross-entropy. Duplicate indices: the last wins.
-    """
-    leaf_values = (jnp.abs(priorities) + eps) ** alpha
-    return replay.replace(
-        tree=sum_tree_set(replay.tree, indices, leaf_values),
-        max_priority=jnp.maximum(replay.max_priority, jnp.max(leaf_values)),
-    )
-
-
-# ---------------------------------------------------------------------------
-# Rank-based PER
-# ---------------------------------------------------------------------------
-
-
-class RankReplay(struct.PyTreeNode):
-    """Rank-based PER: P(rank r) = r^-alpha / sum_{k<=N} k^-alpha (eq. 21, p = 1/rank^alpha).
-
-    The ranking (slots sorted by |delta| descending) is recomputed only by
-    `rank_rerank`, every M updates (a full argsort: ~0.7 s at 1e6 here).
-    Between re-ranks the rank list is, conceptually,
-
-        [items added since the last re-rank, newest first] + [last ranking]
-
-    i.e. new items are treated as top priority (rank 1, 2, ...), which is
-    the rank-based analogue of inserting with max priority. At the next
-    re-rank their |delta| is +inf until they have been trained on, so
-    untrained items stay on top. Approximation when the buffer is full:
-    overwritten slots also keep their old position in the last ranking
-    until the next re-rank (and the last n_new entries of that ranking drop
-    out of reach), which only perturbs probabilities between re-ranks.
-
-    abs_td: (capacity,) float32 latest |delta| per slot (+inf: never
-      trained, -inf: empty).
-    slot_by_rank: (capacity,) int32, slot of rank r+1 at the last re-rank.
-    rank_cdf: (capacity,) float32 cumulative sum_{k<=r+1} k^-alpha (float32:
-      at 1e6 ranks single tail ranks get their probability only to ~20%,
-      but every stratum of the batch is exact to float32 precision).
-    num_new: () int32 items added since the last re-rank (<= capacity).
-    alpha: static float, the rank exponent.
-    """
-
-    storage: Storage
-    abs_td: Array
-    slot_by_rank: Array
-    rank_cdf: Array
-    num_new: Array
-    alpha: float = struct.field(pytree_node=False, default=0.7)
-
-
-def rank_init(example_item: PyTree, capacity: int, alpha: float = 0.7) -> RankReplay:
-    """Empty rank-based PER; `alpha` is fixed here (it shapes the rank CDF)."""
-    ranks = np.arange(1, capacity + 1, dtype=np.float64)
-    return RankReplay(
-        storage=storage_init(example_item, capacity),
-        abs_td=jnp.full((capacity,), -jnp.inf, jnp.float32),
-        slot_by_rank=jnp.arange(capacity, dtype=jnp.int32),
-        rank_cdf=jnp.asarray(np.cumsum(ranks**-alpha), jnp.float32),
-        num_new=jnp.zeros((), jnp.int32),
-        alpha=float(alpha),
-    )
-
-
-def rank_add(replay: RankReplay, batch: PyTree) -> RankReplay:
-    """Insert B items; they rank on top (newest first) until the next re-rank."""
-    storage, slots = storage_add(replay.storage, batch)
-    return replay.replace(
-        storage=storage,
-        abs_td=replay.abs_td.at[slots].set(jnp.inf),
-        num_new=jnp.minimum(replay.num_new + slots.shape[0], storage.capacity),
-    )
-
-
-def rank_sample(replay: RankReplay, key: Array, batch_size: int, beta: Array | float) -> ReplaySample:
-    """Stratified sampling of ranks from the r^-alpha CDF, with IS weights.
-
-    Rank r (0-based) < num_new maps to the r-th newest item; otherwise to
-    slot_by_rank[r - num_new]. The buffer must hold at least one item.
-    """
-    size = replay.storage.size
-    capacity = replay.storage.capacity
-    total = replay.rank_cdf[size - 1]
-    u = (jnp.arange(batch_size) + jax.random.uniform(key, (batch_size,))) / batch_size * total
-    ranks = jnp.minimum(jnp.searchsorted(replay.rank_cdf, u, side="right"), size - 1).astype(jnp.int32)
-    newest = (replay.storage.next_index - 1 - ranks) % capacity
-    ranked = replay.slot_by_rank[jnp.clip(ranks - replay.num_new, 0, capacity - 1)]
-    slots = jnp.where(ranks < replay.num_new, newest, ranked)
-    probabilities = (ranks + 1.0) ** -replay.alpha / total
-    return ReplaySample(
-        indices=slots,
-        items=storage_get(replay.storage, slots),
-        probabilities=probabilities,
-        weights=importance_weights(probabilities, size, beta),
-    )
-
-
-def rank_update(replay: RankReplay, indices: Array, abs_td: Array) -> RankReplay:
-    """Record |delta| (B,) for slots `indices` (B,); takes effect at the next re-rank.
-
-    Duplicate indices: the last wins.
-    """
-    return replay.replace(abs_td=set_last_wins(replay.abs_td, indices, jnp.abs(abs_td)))
-
-
-def rank_rerank(replay: RankReplay) -> RankReplay:
-    """Sort all slots by |delta| descending (empty slots last); resets num_new."""
-    order = jnp.argsort(-replay.abs_td).astype(jnp.int32)
-    return replay.replace(slot_by_rank=order, num_new=jnp.zeros((), jnp.int32))
-
 
 def rank_leaf_values(abs_td: Array, alpha: float) -> Array:
     """Rank-based priorities for a sum tree: (N,) |delta| -> (N,) rank^-alpha (eq. 21).
@@ -430,142 +181,230 @@ def rank_leaf_values(abs_td: Array, alpha: float) -> Array:
     return jnp.zeros_like(by_rank).at[order].set(by_rank)
 
 
-def rank_maybe_rerank(replay: RankReplay, update_step: Array, every: int) -> RankReplay:
-    """`rank_rerank` when update_step % every == 0 (lax.cond: only one branch runs).
-
-    Under `jax.vmap` with a batched `update_step` the cond becomes a select
-    and the sort runs every step: keep the counter unbatched (shared by all
-    seeds) or re-rank outside the vmap.
-    """
-    return jax.lax.cond(update_step % every == 0, rank_rerank, lambda r: r, replay)
 
 
 # ---------------------------------------------------------------------------
-# n-step returns
+# The learner's replay
 # ---------------------------------------------------------------------------
 
 
-def n_step_return(
-    rewards: Array,
-    terminated: Array,
-    truncated: Array,
-    discount: float,
-) -> tuple[Array, Array, Array]:
-    """n-step return of the transition starting at step 0 of a window, per env.
+@struct.dataclass
+class Rows:
+    """Replay storage, every leaf (R, B, ...): R time rows, B envs (one column per env)."""
 
-    Window step k (0..n-1) is the transition (s_k, a_k, r_k, s_{k+1}) of one
-    env; terminated[k] means s_{k+1} is terminal, truncated[k] means the
-    episode was cut by the time limit after step k (s_{k+1} is a normal
-    state; with auto-reset the env's returned next observation is already
-    the *next* episode's first state). Let K = 1 + the first k with
-    terminated or truncated, or K = n if the episode runs through. Then
-
-      return             = sum_{k<K} gamma^k r_k
-      bootstrap_discount = 0 if terminated[K-1] else gamma^K
-      last_step          = K - 1: bootstrap from s_{last_step + 1}, the next
-                           state of window step K-1 - for a truncation this
-                           must be the *final* state before the reset, so the
-                           trainer stores it (not the reset observation).
-
-    Args:
-      rewards: (n, B) float.
-      terminated, truncated: (n, B) bool.
-      discount: gamma.
-    Returns:
-      (return (B,) float32, bootstrap_discount (B,) float32, last_step (B,) int32).
-    """
-    n = rewards.shape[0]
-    episode_end = (terminated | truncated).astype(jnp.int32)
-    ended_before = (jnp.cumsum(episode_end, axis=0) - episode_end) > 0  # (n, B)
-    included = ~ended_before
-    powers = discount ** jnp.arange(n, dtype=jnp.float32)  # (n,)
-    n_step = jnp.sum(jnp.where(included, powers[:, None] * rewards, 0.0), axis=0)
-    num_steps = jnp.sum(included, axis=0).astype(jnp.int32)  # K in 1..n
-    hit_terminal = jnp.any(included & terminated, axis=0)
-    bootstrap_discount = jnp.where(hit_terminal, 0.0, discount ** num_steps.astype(jnp.float32))
-    return n_step.astype(jnp.float32), bootstrap_discount.astype(jnp.float32), num_steps - 1
+    state: Any  # env.compact(s_t), leaves (R, B, ...)
+    action: Array  # (R, B) int8, the action taken (legal in collision-free training)
+    illegal_action: Array  # (R, B) int8, the requested illegal action (valid where `collision`)
+    reward: Array  # (R, B) float32, reward of the action taken
+    terminated: Array  # (R, B) bool, the taken transition ended the episode (terminal)
+    truncated: Array  # (R, B) bool, episode cut by the time limit after this step (not terminal)
+    collision: Array  # (R, B) bool, an illegal action was requested and stored (collision-free only)
 
 
-class NStepRing(struct.PyTreeNode):
-    """The last n steps of each of B envs, oldest first.
+@struct.dataclass
+class Replay:
+    """Rows plus PER over their S = R * B * 2 transitions.
 
-    payload: pytree, leaves (n, B, ...): whatever the trainer needs from a
-      step, typically {obs_t, action_t, next_obs_t} in compact form, where
-      next_obs_t is the real final state when the step was truncated.
-    rewards: (n, B) float32; terminated, truncated: (n, B) bool.
-    num_pushed: () int32 steps pushed so far, saturating at n.
+    Slot of (row, env, kind) is (row * B + env) * 2 + kind, kind 0 = legal,
+    1 = illegal; its tree leaf holds the sampling priority (0 = not
+    sampleable). "rank": items that became sampleable since the last
+    re-rank get the rank-1 value.
     """
 
-    payload: PyTree
-    rewards: Array
-    terminated: Array
-    truncated: Array
-    num_pushed: Array
+    rows: Rows
+    tree: Array  # (2 L,) float32 sum tree over the S slots, L = next power of two >= S
+    max_priority: Array  # () float32 leaf value of new items (p^alpha units; 1 = rank 1 in rank mode)
+    signal: Array  # (S,) float32 latest priority signal per slot (+inf: new, -inf: not sampleable); (0,) if proportional
+    ptr: Array  # () int32, next row to write
+    count: Array  # () int32, rows written so far (saturates at R)
 
     @property
-    def n(self) -> int:
-        return self.rewards.shape[0]
+    def priority(self) -> Array:
+        """(R, B, 2) leaf values of [legal, illegal] transitions (a view for tests / inspection)."""
+        rows_cap, num_envs = self.rows.reward.shape
+        num_leaves = self.tree.shape[0] // 2
+        return self.tree[num_leaves:num_leaves + rows_cap * num_envs * 2].reshape(rows_cap, num_envs, 2)
 
 
-class NStepTransition(NamedTuple):
-    """One n-step transition per env, starting at the ring's oldest step.
+class Batch(NamedTuple):
+    """A sampled minibatch (shapes for batch size M)."""
 
-    first: payload of the oldest step (leaves (B, ...)): take s_t, a_t here.
-    last: payload of window step `last_step` (leaves (B, ...)): take the
-      bootstrap state s_{t+K} = its next_obs here.
-    n_step_return: (B,) float32; bootstrap_discount: (B,) float32.
-    valid: () bool, False while the ring is still filling (first n-1 pushes):
-      do not store those.
-    """
-
-    first: PyTree
-    last: PyTree
-    n_step_return: Array
-    bootstrap_discount: Array
-    valid: Array
+    obs: Array  # (M, *obs_shape)
+    action: Array  # (M,) int32
+    ret: Array  # (M,) float32, n-step discounted return
+    discount: Array  # (M,) float32, gamma^k, 0 if terminal
+    next_obs: Array  # (M, *obs_shape), the bootstrap state (dummy where discount = 0)
+    weight: Array  # (M,) float32 IS weights, 0 for invalid items
+    row: Array  # (M,) int32
+    column: Array  # (M,) int32, env * 2 + (0 legal | 1 illegal)
+    slot: Array  # (M,) int32 PER slot, row * 2B + column
 
 
-def nstep_init(example_payload: PyTree, n: int) -> NStepRing:
-    """Empty ring; `example_payload` has leaves (B, ...) (one step of B envs)."""
-    num_envs = jax.tree.leaves(example_payload)[0].shape[0]
-    return NStepRing(
-        payload=jax.tree.map(lambda x: jnp.zeros((n,) + tuple(x.shape), x.dtype), example_payload),
-        rewards=jnp.zeros((n, num_envs), jnp.float32),
-        terminated=jnp.zeros((n, num_envs), bool),
-        truncated=jnp.zeros((n, num_envs), bool),
-        num_pushed=jnp.zeros((), jnp.int32),
-    )
+class ReplayFns(NamedTuple):
+    """What `make_replay` returns; see the module docstring."""
+
+    init: Callable[[], Replay]
+    store: Callable[..., Replay]
+    sample: Callable[[Array, Replay, Array], Batch]
+    update: Callable[[Replay, Batch, Array], Replay]
+    rerank: Callable[[Replay], Replay]
 
 
-def nstep_push(ring: NStepRing, payload: PyTree, reward: Array, terminated: Array, truncated: Array) -> NStepRing:
-    """Append one env step (payload leaves (B, ...), reward/flags (B,)), dropping the oldest."""
+def make_replay(config: TrainConfig, env) -> ReplayFns:
+    """The replay functions for `config` (replay and schedule parts) and a `agents.envs.LearnerEnv`."""
+    rc = config.replay
+    num_envs, rows_cap = config.schedule.num_envs, config.buffer_rows
+    num_slots = rows_cap * num_envs * 2
+    num_leaves = num_leaves_for(num_slots)
+    rank_mode = rc.scheme == "rank"
+    penalty = jnp.float32(env.collision_penalty)
 
-    def shift(buffer: Array, new: Array) -> Array:
-        return jnp.concatenate([buffer[1:], new[None].astype(buffer.dtype)], axis=0)
+    def slot_of(row: Array, env_index: Array, kind: Array | int) -> Array:
+        """PER slot (int32, broadcast shape) of transition `kind` (0 legal, 1 illegal) of (row, env)."""
+        return ((row * num_envs + env_index) * 2 + kind).astype(jnp.int32)
 
-    return NStepRing(
-        payload=jax.tree.map(shift, ring.payload, payload),
-        rewards=shift(ring.rewards, reward),
-        terminated=shift(ring.terminated, terminated),
-        truncated=shift(ring.truncated, truncated),
-        num_pushed=jnp.minimum(ring.num_pushed + 1, ring.n),
-    )
+    def init() -> Replay:
+        _, example = jax.eval_shape(env.reset, jax.random.key(0))
+        record = jax.eval_shape(env.compact, example)
+        empty = lambda shape, dtype: jnp.zeros((rows_cap, num_envs) + tuple(shape), dtype)
+        rows = Rows(
+            state=jax.tree.map(lambda x: empty(x.shape, x.dtype), record),
+            action=empty((), jnp.int8),
+            illegal_action=empty((), jnp.int8),
+            reward=empty((), jnp.float32),
+            terminated=empty((), bool),
+            truncated=empty((), bool),
+            collision=empty((), bool),
+        )
+        return Replay(
+            rows=rows,
+            tree=jnp.zeros((2 * num_leaves,), jnp.float32),
+            max_priority=jnp.ones((), jnp.float32),
+            signal=jnp.full((num_slots if rank_mode else 0,), -jnp.inf, jnp.float32),
+            ptr=jnp.zeros((), jnp.int32),
+            count=jnp.zeros((), jnp.int32),
+        )
+
+    def store(replay: Replay, env_state, reward, terminated, truncated, info) -> Replay:
+        """Write row `ptr`: state s_t of every env (batched `env_state`) and what happened after it."""
+        collision = info["collision"] & config.env.collision_free
+        row = Rows(
+            state=jax.vmap(env.compact)(env_state),
+            action=info["action_taken"].astype(jnp.int8),
+            illegal_action=info["action_requested"].astype(jnp.int8),
+            reward=reward.astype(jnp.float32),
+            terminated=terminated,
+            truncated=truncated,
+            collision=collision,
+        )
+        ptr = replay.ptr
+        rows = jax.tree.map(lambda buf, new: jax.lax.dynamic_update_index_in_dim(buf, new, ptr, 0), replay.rows, row)
+        initial = jnp.float32(1.0) if rc.priority == "uniform" else replay.max_priority
+        # The legal transition of row ptr needs s_{t+1} (the next row): it becomes
+        # sampleable when that row is written, i.e. now for row ptr - 1, unless that
+        # row was cut by the time limit (its next state was not stored; its legal
+        # slot is still 0 from when it was written). Row ptr is overwritten: its
+        # legal slot waits for the next row, its illegal one is sampleable where
+        # an illegal action was stored.
+        prev = (ptr - 1) % rows_cap
+        prev_ok = (replay.count > 0) & ~replay.rows.truncated[prev]
+        column = jnp.arange(num_envs)
+        slots = jnp.concatenate([slot_of(prev, column, 0), slot_of(ptr, column, 0), slot_of(ptr, column, 1)])  # (3B,)
+        sampleable = jnp.concatenate([jnp.broadcast_to(prev_ok, (num_envs,)), jnp.zeros((num_envs,), bool), collision])
+        tree = sum_tree_set(replay.tree, slots, jnp.where(sampleable, initial, 0.0))
+        signal = replay.signal
+        if rank_mode:  # new items rank on top until trained on; the rest drop out of the next ranking
+            signal = signal.at[slots].set(jnp.where(sampleable, jnp.inf, -jnp.inf))
+        return replay.replace(rows=rows, tree=tree, signal=signal, ptr=(ptr + 1) % rows_cap,
+                              count=jnp.minimum(replay.count + 1, rows_cap))
+
+    def n_step_target(rows: Rows, row: Array, column: Array, avail: Array):
+        """n-step return from row `row` of env `column` along the *taken* actions.
+
+        avail: newer rows stored after `row`. Returns (ret, discount, bootstrap_row, valid).
+        """
+        ret = jnp.zeros((), jnp.float32)
+        disc = jnp.ones((), jnp.float32)
+        steps = jnp.zeros((), jnp.int32)
+        stopped = jnp.zeros((), bool)
+        terminal = jnp.zeros((), bool)
+        for k in range(rc.n_step):
+            idx = (row + k) % rows_cap
+            term_k, trunc_k = rows.terminated[idx, column], rows.truncated[idx, column]
+            # Transition row+k is usable if its next state is stored (or it is terminal).
+            include = ~stopped & (k <= avail) & ~trunc_k & (term_k | (k + 1 <= avail))
+            ret = ret + jnp.where(include, disc * rows.reward[idx, column], 0.0)
+            disc = jnp.where(include, disc * rc.gamma, disc)
+            steps = steps + include
+            terminal = terminal | (include & term_k)
+            stopped = stopped | ~include | term_k
+        discount = jnp.where(terminal, 0.0, disc)
+        return ret, discount, (row + steps) % rows_cap, steps > 0
+
+    def sample(key: Array, replay: Replay, beta: Array) -> Batch:
+        """PER minibatch of M = batch_size: stratified `sum_tree_sample` over the S slots.
+
+        IS weights: eq. 22 normalised by the batch max, N = transitions stored
+        (it cancels in the normalisation). Items with P = 0 (only if nothing is
+        sampleable) get weight 0.
+        """
+        slot, prob = sum_tree_sample(replay.tree, key, rc.batch_size)  # (M,), (M,)
+        slot = jnp.minimum(slot, num_slots - 1)  # padding leaves are 0, never drawn; keeps gathers in range
+        p_ok = prob > 0
+        stored = (replay.count * num_envs).astype(jnp.float32)
+        weight = importance_weights(jnp.where(p_ok, prob, jnp.max(prob)), jnp.maximum(stored, 1.0), beta)
+        row, column = slot // (2 * num_envs), slot % (2 * num_envs)
+        env_index, illegal = column // 2, (column % 2) == 1
+        rows = replay.rows
+        avail = (replay.ptr - 1 - row) % rows_cap
+        ret, discount, boot_row, valid = jax.vmap(functools.partial(n_step_target, rows))(row, env_index, avail)
+        legal_action = rows.action[row, env_index].astype(jnp.int32)
+        action = jnp.where(illegal, rows.illegal_action[row, env_index].astype(jnp.int32), legal_action)
+        ret = jnp.where(illegal, penalty, ret)
+        discount = jnp.where(illegal, 0.0, discount)
+        boot_row = jnp.where(illegal, row, boot_row)
+        valid = jnp.where(illegal, rows.collision[row, env_index], valid) & p_ok
+
+        def obs_at(r, e):
+            return env.expand(jax.tree.map(lambda x: x[r, e], rows.state))
+
+        obs = jax.vmap(obs_at)(row, env_index)
+        next_obs = jax.vmap(obs_at)(boot_row, env_index)
+        return Batch(obs, action, ret, discount, next_obs, jnp.where(valid, weight, 0.0), row, column, slot)
+
+    def update(replay: Replay, batch: Batch, signal: Array) -> Replay:
+        """New priorities from the raw signal (M,) >= 0 of the sampled items (eq. 31, |TD| or loss).
+
+        Invalid items (weight 0) only come from slots with priority 0: they
+        keep 0. Rank scheme: the tree changes at the next `rerank`. Duplicate
+        slots: the last one in the batch wins.
+        """
+        valid = batch.weight > 0
+        if rank_mode:
+            return replay.replace(signal=set_last_wins(replay.signal, batch.slot, jnp.where(valid, signal, -jnp.inf)))
+        if rc.priority == "uniform":
+            new_p = jnp.ones_like(signal)
+        else:
+            new_p = (signal + rc.eps) ** rc.alpha
+        tree = sum_tree_set(replay.tree, batch.slot, jnp.where(valid, new_p, 0.0))
+        max_priority = jnp.maximum(replay.max_priority, jnp.max(jnp.where(valid, new_p, 0.0)))
+        return replay.replace(tree=tree, max_priority=max_priority)
+
+    def rerank(replay: Replay) -> Replay:
+        """Rank scheme: leaves <- rank^-alpha of the signal over the sampleable slots (eq. 21); a full sort."""
+        if not rank_mode:
+            return replay
+        return replay.replace(tree=sum_tree_build(rank_leaf_values(replay.signal, rc.alpha), num_leaves))
+
+    return ReplayFns(init=init, store=store, sample=sample, update=update, rerank=rerank)
 
 
-def nstep_emit(ring: NStepRing, discount: float) -> NStepTransition:
-    """The n-step transition that starts at the ring's oldest step, for every env.
-
-    Push then emit once per env step: every step becomes the start of
-    exactly one transition, n-1 steps later; episode ends inside the window
-    cut the return (see `n_step_return`), so nothing crosses into the next
-    episode.
-    """
-    returns, bootstrap_discount, last_step = n_step_return(ring.rewards, ring.terminated, ring.truncated, discount)
-    env = jnp.arange(ring.rewards.shape[1])
-    return NStepTransition(
-        first=jax.tree.map(lambda x: x[0], ring.payload),
-        last=jax.tree.map(lambda x: x[last_step, env], ring.payload),
-        n_step_return=returns,
-        bootstrap_discount=bootstrap_discount,
-        valid=ring.num_pushed >= ring.n,
-    )
+def bytes_per_transition(config: TrainConfig, env) -> int:
+    """Replay bytes per stored env step (one row entry, incl. its share of the PER bookkeeping)."""
+    _, example = jax.eval_shape(env.reset, jax.random.key(0))
+    record = jax.eval_shape(env.compact, example)
+    state = sum(math.prod(x.shape) * x.dtype.itemsize for x in jax.tree.leaves(record))
+    entries = config.buffer_rows * config.schedule.num_envs
+    tree = 2 * num_leaves_for(2 * entries) * 4 / entries  # sum tree, ~8-16 bytes
+    signal = 2 * 4 if config.replay.scheme == "rank" else 0
+    return state + 1 + 1 + 4 + 3 + math.ceil(tree) + signal

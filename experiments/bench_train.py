@@ -14,14 +14,16 @@ are wall clock on whatever else the machine is doing: compare rows of one run.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import jax
-import jax.numpy as jnp
 
-from agents.config import apply_overrides, get_config
-from agents.train import bytes_per_transition, make_train
+from agents.overrides import apply_overrides
+from agents.envs import make_env
+from agents.learner import make_train
+from agents.presets import get_config
+from agents.replay import bytes_per_transition
+from agents.runs import training_maps
 from mapping_jax.env import reset, step_auto_reset
 
 
@@ -55,21 +57,21 @@ def time_blocks(fn, state, n: int):
 
 
 def bench(config, maps, blocks: int) -> dict[str, float]:
-    fns = make_train(config, maps)
+    fns = make_train(config, make_env(config.env, maps))
     state = fns.init(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
     state, _ = fns.act_block(state)
     state, _ = fns.train_block(state)
     jax.block_until_ready(state)
     compile_s = time.perf_counter() - t0
-    steps_per_block = config.num_envs * config.iterations_per_update
+    steps_per_block = config.schedule.num_envs * config.schedule.iterations_per_update
     state, act_s = time_blocks(fns.act_block, state, blocks)
     state, train_s = time_blocks(fns.train_block, state, blocks)
     return dict(
         compile_s=compile_s,
         act_steps_per_s=blocks * steps_per_block / act_s,
         train_steps_per_s=blocks * steps_per_block / train_s,
-        updates_per_s=blocks * config.updates_per_iteration / train_s,
+        updates_per_s=blocks * config.schedule.updates_per_iteration / train_s,
     )
 
 
@@ -81,21 +83,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--torsos", nargs="+", default=["shallow", "deep"])
     args = parser.parse_args(argv)
 
-    from experiments.train import training_maps
-
     base = apply_overrides(get_config(args.config), args.set)
-    base = dataclasses.replace(base, buffer_size=min(base.buffer_size, 64 * base.num_envs * 8),
-                               learning_starts=base.batch_size)
+    num_envs = base.schedule.num_envs
+    base = apply_overrides(base, [f"buffer_size={min(base.replay.buffer_size, 64 * num_envs * 8)}",
+                                  f"learning_starts={base.replay.batch_size}"])
     maps, _ = training_maps(base)
-    env_rate = env_only_rate(base.env_params(), maps, base.num_envs)
-    print(f"config {base.name}: {base.num_envs} envs, batch {base.batch_size}, "
-          f"1 update per {base.env_steps_per_update} env steps, n-step {base.n_step}; "
-          f"{bytes_per_transition(base)} bytes per stored transition; devices: {jax.devices()}")
+    env_rate = env_only_rate(base.env.params(), maps, num_envs)
+    print(f"config {base.name}: {num_envs} envs, batch {base.replay.batch_size}, "
+          f"1 update per {base.schedule.env_steps_per_update} env steps, n-step {base.replay.n_step}; "
+          f"{bytes_per_transition(base, make_env(base.env, maps))} bytes per stored transition; devices: {jax.devices()}")
     header = f"{'torso':8} {'env-only steps/s':>17} {'acting steps/s':>15} {'training steps/s':>17} {'updates/s':>10} {'compile s':>10}"
     print(header)
     print("-" * len(header))
     for torso in args.torsos:
-        result = bench(dataclasses.replace(base, torso=torso), maps, args.blocks)
+        result = bench(apply_overrides(base, [f"torso={torso}"]), maps, args.blocks)
         print(f"{torso:8} {env_rate:17.0f} {result['act_steps_per_s']:15.0f} {result['train_steps_per_s']:17.0f} "
               f"{result['updates_per_s']:10.1f} {result['compile_s']:10.0f}", flush=True)
 

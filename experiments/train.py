@@ -1,135 +1,31 @@
-"""Train DDDQN / Rainbow on the mapping env; resumable, with periodic validation.
+"""Train DDDQN / Rainbow (`agents.runs.train`): the command line; resumable, with periodic validation.
 
     python -m experiments.train --config cpu --out runs/cpu --minutes 85
     python -m experiments.train --config cpu --out runs/cpu --resume          # continue exactly
     python -m experiments.train --config tiny --steps 4000 --set lr=3e-4 --set torso=deep --out runs/t
+    python -m experiments.train --config coverage --out runs/coverage          # the 2D coverage gridworld
 
-The run directory holds:
-  config.json            the resolved TrainConfig (the run's identity; --resume reads it)
-  metrics.jsonl          one line per chunk: env_steps, updates, steps/s, training-episode stats
-  eval.jsonl             one line per validation: Table-1 rows after 50 steps and at the end
-  training_curve.png     litter found per episode (training) and on the validation maps
-  checkpoints/ckpt-*/    the whole TrainState (params, target, Adam, replay, env states, key)
-  policy/ckpt-*/         the online network only, for `agents.train.policy_from_run`
-
-Resuming restores the state of the last checkpoint and truncates the metric
-files to what they were at that checkpoint, so the resumed run continues
-exactly as an uninterrupted one. `--steps` / `--minutes` bound this
-invocation: the run stops at a chunk boundary, checkpoints and exits (a
-later --resume continues; a larger --steps extends total_env_steps).
-
-Training maps: the training split of the shipped real maps (67 maps x 8
-dihedral orientations); validation: the 40 held-out maps, with the protocol
-of `experiments.evaluate` (centre start, collisions forbidden, oscillation
-breaker).
+`--set KEY=VALUE` overrides a config field: `part.field` (`replay.n_step=5`),
+or a field name only one part has (`lr`, `torso`); `none` switches off a
+field that can be off (`exploration.off_step=none`). The run directory's
+layout is described in `agents.runs`. `--steps` / `--minutes` bound this
+invocation: the run stops at a chunk boundary, checkpoints and exits (a later
+--resume continues; a larger --steps extends total_env_steps).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
-import math
 import sys
-import time
 from pathlib import Path
-from typing import Any
 
-import jax
-import numpy as np
-
-from agents.checkpoint import latest_checkpoint, load_checkpoint, read_meta, save_checkpoint
-from agents.config import PRESETS, TrainConfig, apply_overrides, get_config
-from agents.train import (
-    CHECKPOINT_DIR,
-    CONFIG_FILE,
-    POLICY_DIR,
-    GreedyQ,
-    bytes_per_transition,
-    make_train,
-    summarize_chunk,
-)
-
-METRICS_FILE = "metrics.jsonl"
-EVAL_FILE = "eval.jsonl"
-PLOT_FILE = "training_curve.png"
-
-
-def training_maps(config: TrainConfig):
-    """(train bank, validation bank) for the config's env: the shipped split of experiments.evaluate."""
-    from mapping_jax.maps import shipped_split
-
-    return shipped_split(config.env_params())
-
-
-def _truncate_lines(path: Path, n_lines: int) -> None:
-    if not path.exists():
-        return
-    lines = path.read_text().splitlines(keepends=True)
-    path.write_text("".join(lines[:n_lines]))
-
-
-def _count_lines(path: Path) -> int:
-    return len(path.read_text().splitlines()) if path.exists() else 0
-
-
-def _append_json(path: Path, record: dict[str, Any]) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
-
-
-def validate(config: TrainConfig, apply_fn: GreedyQ, variables, maps) -> dict[str, Any]:
-    """Greedy policy (noise off, breaker on) on the validation maps; Table-1 style rows."""
-    from agents.policies import q_policy, with_breaker
-    from experiments.evaluate import evaluate
-
-    policy = with_breaker(q_policy(apply_fn, variables, name=config.name))
-    params = config.eval_env_params()
-    results = evaluate(policy, params, maps, episodes=config.eval_episodes, steps=params.max_steps, seed=0)
-    summary = results.summary()
-    return {"after_50": summary["after_50"], "end": summary["end"],
-            "illegal_requests_per_episode": summary["illegal_requests_per_episode"]}
-
-
-def plot_curves(run_dir: Path) -> None:
-    """training_curve.png: training-episode litter and validation litter vs env steps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    metrics = [json.loads(l) for l in (run_dir / METRICS_FILE).read_text().splitlines()] if (run_dir / METRICS_FILE).exists() else []
-    evals = [json.loads(l) for l in (run_dir / EVAL_FILE).read_text().splitlines()] if (run_dir / EVAL_FILE).exists() else []
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
-    if metrics:
-        steps = np.array([m["env_steps"] for m in metrics])
-        litter = np.array([m["litter_found"] for m in metrics], dtype=float)
-        ok = np.isfinite(litter)
-        axes[0].plot(steps[ok], litter[ok], ".", ms=3, alpha=0.5, label="per chunk")
-        if ok.sum() >= 5:
-            k = max(1, ok.sum() // 20)
-            smooth = np.convolve(litter[ok], np.ones(k) / k, mode="valid")
-            axes[0].plot(steps[ok][k - 1:], smooth, "-", label=f"mean of {k}")
-        axes[0].set_title("training episodes: litter found at episode end")
-        axes[0].set_xlabel("env steps")
-        axes[0].legend()
-        loss = np.array([m["loss"] for m in metrics], dtype=float)
-        axes[1].plot(steps, loss, "-", lw=1)
-        axes[1].set_title("loss")
-        axes[1].set_yscale("log")
-        axes[1].set_xlabel("env steps")
-    if evals:
-        steps = np.array([e["env_steps"] for e in evals], dtype=float)  # floats: scientific tick labels
-        axes[2].errorbar(steps, [e["end"]["mean"] for e in evals], yerr=[e["end"]["std"] for e in evals],
-                         fmt="o-", label="at end")
-        axes[2].errorbar(steps, [e["after_50"]["mean"] for e in evals], yerr=[e["after_50"]["std"] for e in evals],
-                         fmt="s-", label="after 50 steps")
-        axes[2].set_title("validation maps: litter found (greedy + breaker)")
-        axes[2].set_xlabel("env steps")
-        axes[2].legend()
-    fig.tight_layout()
-    fig.savefig(run_dir / PLOT_FILE, dpi=100)
-    plt.close(fig)
+from agents.checkpoint import latest_checkpoint
+from agents.config import TrainConfig
+from agents.overrides import apply_overrides
+from agents.envs import make_env
+from agents.presets import PRESETS, get_config
+from agents.replay import bytes_per_transition
+from agents.runs import CHECKPOINT_DIR, CONFIG_FILE, load_config, train, training_maps
 
 
 def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
@@ -138,7 +34,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
     saved = out / CONFIG_FILE
     resuming = bool(args.resume) and saved.exists() and latest_checkpoint(out / CHECKPOINT_DIR) is not None
     if resuming:
-        config = TrainConfig.from_json(saved.read_text())
+        config = load_config(out)
         if args.config and args.config != config.name:
             raise ValueError(f"--resume: {out} holds a {config.name!r} run, not {args.config!r}")
     else:
@@ -149,95 +45,12 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
         config = get_config(args.config)
     overrides = list(args.set or [])
     if args.steps is not None:
-        overrides.append(f"total_env_steps={args.steps}")
+        overrides.append(f"schedule.total_env_steps={args.steps}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
     if overrides:
         config = apply_overrides(config, overrides)
     return config, resuming
-
-
-def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None = None,
-          progress: bool = True, evaluate: bool = True) -> dict[str, Any]:
-    """Run (or continue) training into `out`; returns the last chunk's metrics record."""
-    from tqdm.auto import tqdm
-
-    out.mkdir(parents=True, exist_ok=True)
-    (out / CONFIG_FILE).write_text(config.to_json())
-    train_maps, val_maps = training_maps(config)
-    fns = make_train(config, train_maps)
-    apply_fn = GreedyQ(fns.network)
-
-    state = fns.init(jax.random.PRNGKey(config.seed))
-    if resuming:
-        path = latest_checkpoint(out / CHECKPOINT_DIR)
-        host_state, meta = load_checkpoint(path, state)
-        state = jax.device_put(host_state)
-        _truncate_lines(out / METRICS_FILE, meta["metrics_lines"])
-        _truncate_lines(out / EVAL_FILE, meta["eval_lines"])
-        print(f"resumed from {path} at env step {meta['env_steps']}", flush=True)
-    else:
-        for name in (METRICS_FILE, EVAL_FILE):
-            (out / name).unlink(missing_ok=True)
-
-    def checkpoint(state) -> None:
-        iteration = int(jax.device_get(state.iteration))
-        meta = dict(iteration=iteration, env_steps=int(jax.device_get(state.env_steps)),
-                    metrics_lines=_count_lines(out / METRICS_FILE), eval_lines=_count_lines(out / EVAL_FILE))
-        save_checkpoint(out / CHECKPOINT_DIR, state, meta, tag=iteration, keep=config.keep_checkpoints)
-        save_checkpoint(out / POLICY_DIR, state.variables, meta, tag=iteration, keep=1)
-        plot_curves(out)
-
-    env_steps = int(jax.device_get(state.env_steps))
-    chunks_done = env_steps // config.env_steps_per_chunk
-    deadline = None if minutes is None else time.time() + 60.0 * minutes
-    record: dict[str, Any] = {}
-    bar = tqdm(total=config.num_chunks * config.env_steps_per_chunk, initial=env_steps, unit="step",
-               disable=not progress, dynamic_ncols=True, desc=config.name)
-    last_saved = chunks_done
-    try:
-        while chunks_done < config.num_chunks:
-            if deadline is not None and time.time() > deadline:
-                print(f"time budget of {minutes} min reached", flush=True)
-                break
-            t0 = time.time()
-            state, metrics = fns.chunk(state)
-            summary = summarize_chunk(metrics)
-            elapsed = time.time() - t0
-            chunks_done += 1
-            env_steps = chunks_done * config.env_steps_per_chunk
-            record = dict(env_steps=env_steps, updates=int(jax.device_get(state.updates)), chunk_seconds=elapsed,
-                          env_steps_per_s=config.env_steps_per_chunk / elapsed,
-                          updates_per_s=summary["updates_in_chunk"] / elapsed, **summary)
-            _append_json(out / METRICS_FILE, record)
-            bar.update(config.env_steps_per_chunk)
-            bar.set_postfix(sps=f"{record['env_steps_per_s']:.0f}", ups=f"{record['updates_per_s']:.1f}",
-                            litter=f"{summary['litter_found']:.1f}", eps=f"{summary['epsilon']:.2f}",
-                            loss=f"{summary['loss']:.3f}")
-            previous = env_steps - config.env_steps_per_chunk
-            if (evaluate and config.eval_every_env_steps
-                    and env_steps // config.eval_every_env_steps > previous // config.eval_every_env_steps):
-                t_eval = time.time()
-                result = validate(config, apply_fn, state.variables, val_maps)
-                result = dict(env_steps=env_steps, seconds=time.time() - t_eval, **result)
-                _append_json(out / EVAL_FILE, result)
-                bar.write(f"[eval @ {env_steps}] litter after 50: {result['after_50']['mean']:.1f}, "
-                          f"at end: {result['end']['mean']:.1f} ({result['end']['percent']:.0f}%)")
-            if config.checkpoint_every_chunks and chunks_done % config.checkpoint_every_chunks == 0:
-                checkpoint(state)
-                last_saved = chunks_done
-    except KeyboardInterrupt:
-        print("interrupted: the state of the last completed chunk is saved", flush=True)
-    finally:
-        bar.close()
-    if chunks_done != last_saved or not latest_checkpoint(out / CHECKPOINT_DIR):
-        checkpoint(state)
-    if chunks_done >= config.num_chunks and evaluate:
-        final = validate(config, apply_fn, state.variables, val_maps)
-        (out / "final_eval.json").write_text(json.dumps(dict(env_steps=env_steps, **final), indent=1))
-        print(f"final validation: after 50 steps {final['after_50']['mean']:.1f}, "
-              f"at end {final['end']['mean']:.1f} litter", flush=True)
-    return record
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -249,7 +62,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--minutes", type=float, help="wall-clock budget of this invocation; stops at a chunk boundary")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    parser.add_argument("--set", action="append", metavar="KEY=VALUE", help="override any TrainConfig field (repeatable)")
+    parser.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field, e.g. replay.n_step=5 or lr=1e-4 (repeatable)")
     parser.add_argument("--no-eval", action="store_true", help="skip the periodic validation")
     parser.add_argument("--no-progress", action="store_true")
     return parser
@@ -262,9 +75,10 @@ def main(argv: list[str] | None = None) -> None:
     except (ValueError, FileExistsError) as error:
         sys.exit(f"error: {error}")
     print(config.to_json(), flush=True)
-    print(f"replay: {config.buffer_rows} rows x {config.num_envs} envs, "
-          f"{bytes_per_transition(config)} bytes/transition, "
-          f"{bytes_per_transition(config) * config.buffer_rows * config.num_envs / 2**20:.0f} MiB", flush=True)
+    env = make_env(config.env, training_maps(config)[0])
+    size = bytes_per_transition(config, env)
+    print(f"replay: {config.buffer_rows} rows x {config.schedule.num_envs} envs, {size} bytes/transition, "
+          f"{size * config.buffer_rows * config.schedule.num_envs / 2**20:.0f} MiB", flush=True)
     train(config, Path(args.out), resuming, minutes=args.minutes, progress=not args.no_progress,
           evaluate=not args.no_eval)
 

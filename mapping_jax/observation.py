@@ -24,9 +24,6 @@ import jax.numpy as jnp
 
 from mapping_jax.types import EnvParams, EnvState
 
-CHANNELS = ("height", "belief", "entropy", "position", "rotation")
-
-
 def observe(state: EnvState, params: EnvParams) -> chex.Array:
     """(X + 2, Y + 2, 5) float32 observation of one env state.
 

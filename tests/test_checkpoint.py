@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from agents.checkpoint import latest_checkpoint, load_checkpoint, read_meta, save_checkpoint
+from agents.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 
 
 def _tree(seed: int = 0):
@@ -25,9 +25,9 @@ def _tree(seed: int = 0):
 def test_round_trip_is_bitwise(tmp_path):
     tree = _tree(1)
     path = save_checkpoint(tmp_path, tree, {"iteration": 3, "note": "x"}, tag=3)
-    assert latest_checkpoint(tmp_path) == path and read_meta(path) == {"iteration": 3, "note": "x"}
+    assert latest_checkpoint(tmp_path) == path
     loaded, meta = load_checkpoint(path, _tree(0))
-    assert meta["iteration"] == 3
+    assert meta == {"iteration": 3, "note": "x"}
     for a, b in zip(jax.tree.leaves(tree), jax.tree.leaves(loaded)):
         assert np.asarray(a).dtype == b.dtype
         np.testing.assert_array_equal(np.asarray(a), b)
@@ -41,7 +41,7 @@ def test_keeps_only_the_newest(tmp_path):
         save_checkpoint(tmp_path, _tree(tag), {"iteration": tag}, tag=tag, keep=2)
     kept = sorted(p.name for p in tmp_path.glob("ckpt-*"))
     assert kept == ["ckpt-000000000003", "ckpt-000000000004"]
-    assert read_meta(latest_checkpoint(tmp_path))["iteration"] == 4
+    assert load_checkpoint(latest_checkpoint(tmp_path), _tree(0))[1]["iteration"] == 4
 
 
 def test_interrupted_save_leaves_previous_checkpoint(tmp_path):

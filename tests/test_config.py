@@ -1,12 +1,16 @@
-"""TrainConfig presets, validation and `--set key=value` overrides."""
+"""TrainConfig parts, presets, validation (types included), old flat configs and `--set key=value`."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 
 import pytest
 
-from agents.config import PRESETS, TrainConfig, apply_overrides, get_config
+from agents.config import EnvConfig, NetworkConfig, OptimiserConfig, ReplayConfig, ScheduleConfig, TrainConfig
+from agents.overrides import apply_overrides, parse_value
+from agents.presets import PRESETS, get_config
 from experiments.train import build_parser, resolve_config
 
 
@@ -15,41 +19,49 @@ def test_presets_are_valid_and_round_trip_through_json(name):
     config = get_config(name)
     assert config.name == name
     assert TrainConfig.from_json(config.to_json()) == config
-    assert config.env_params().n_actions in (4, 8)
+    if config.env.kind == "mapping":
+        assert config.env.params().n_actions in (4, 8)
     hash(config)  # frozen: usable as a static jit argument
 
 
 def test_paper_presets_match_reference():
     small = get_config("dddqn_small")
-    assert (small.algorithm, small.env_preset, small.reward_l, small.reward_h, small.lr) == ("dddqn", "small", 10.0, 100.0, 1e-7)
-    assert small.env_params().max_steps == 800
+    assert (small.network.algorithm, small.env.preset, small.env.reward_l, small.env.reward_h, small.optimiser.lr) == (
+        "dddqn", "small", 10.0, 100.0, 1e-7)
+    assert small.env.params().max_steps == 800 and small.exploration.off_step is None
     large = get_config("rainbow_large")
-    assert (large.lr, large.total_env_steps, large.exploration_off_step, large.buffer_size) == (1e-6, 10_000_000, 5_000_000, 1_500_000)
-    assert large.env_params().max_steps == 400 and large.env_params().collision_mode == "terminate"
-    assert math.isinf(get_config("rainbow_large_no_entropy").reward_h)
-    assert get_config("rainbow_large_h10").reward_h == 10.0
-    assert get_config("rainbow_large_shallow").torso == "shallow"
+    assert (large.optimiser.lr, large.schedule.total_env_steps, large.exploration.off_step, large.replay.buffer_size) == (
+        1e-6, 10_000_000, 5_000_000, 1_500_000)
+    assert large.env.params().max_steps == 400 and large.env.params().collision_mode == "terminate"
+    assert math.isinf(get_config("rainbow_large_no_entropy").env.reward_h)
+    assert get_config("rainbow_large_h10").env.reward_h == 10.0
+    assert get_config("rainbow_large_shallow").network.torso == "shallow"
     cf = get_config("rainbow_large_collision_free")
-    assert cf.collision_free and cf.reward_h == 25.0 and cf.env_params().collision_mode == "forbid"
+    assert cf.env.collision_free and cf.env.reward_h == 25.0 and cf.env.params().collision_mode == "forbid"
     # The paper's modified PER is rank-based (section 4); the cpu preset keeps the proportional one.
-    assert all(get_config(name).per_scheme == "rank" for name in PRESETS if name.startswith(("rainbow_large", "dddqn")))
+    assert all(get_config(n).replay.scheme == "rank" for n in PRESETS if n.startswith(("rainbow_large", "dddqn")))
     with pytest.raises(ValueError, match="needs a non-uniform priority"):
-        get_config("rainbow_large", priority="uniform")
+        get_config("rainbow_large", replay=dict(priority="uniform"))
     cpu = get_config("cpu")
-    assert cpu.per_scheme == "proportional"
-    assert cpu.collision_free and cpu.env_preset == "large" and cpu.buffer_size <= 200_000
+    assert cpu.replay.scheme == "proportional" and cpu.env.collision_free and cpu.replay.buffer_size <= 200_000
 
 
 def test_evaluation_env_follows_the_protocol():
-    params = get_config("rainbow_large").eval_env_params()
+    params = get_config("rainbow_large").env.eval_params()
     assert params.start == "centre" and params.collision_mode == "forbid"
 
 
-def test_overrides_parse_types():
-    config = apply_overrides(get_config("cpu"), ["lr=3e-4", "torso=deep", "collision_free=false",
-                                                 "total_env_steps=2_000_000", "reward_h=inf", "num_envs=64"])
-    assert config.lr == 3e-4 and config.torso == "deep" and config.collision_free is False
-    assert config.total_env_steps == 2_000_000 and math.isinf(config.reward_h) and config.num_envs == 64
+def test_overrides_parse_types_by_part_and_bare_names():
+    config = apply_overrides(get_config("cpu"), [
+        "lr=3e-4", "network.torso=deep", "collision_free=false", "total_env_steps=2_000_000", "reward_h=inf",
+        "num_envs=64", "exploration.off_step=none", "max_grad_norm=off", "seed=3"])
+    assert config.optimiser.lr == 3e-4 and config.network.torso == "deep" and config.env.collision_free is False
+    assert config.schedule.total_env_steps == 2_000_000 and math.isinf(config.env.reward_h)
+    assert config.schedule.num_envs == 64 and config.exploration.off_step is None
+    assert config.optimiser.max_grad_norm is None and config.seed == 3
+    # Old flat names still work, 0 meaning "off" as before.
+    old = apply_overrides(get_config("cpu"), ["per_scheme=rank", "priority_alpha=0.7", "exploration_off_step=0"])
+    assert (old.replay.scheme, old.replay.alpha, old.exploration.off_step) == ("rank", 0.7, None)
 
 
 @pytest.mark.parametrize(
@@ -59,13 +71,16 @@ def test_overrides_parse_types():
         ("batch_size=999999", "exceeds buffer_size"),
         ("torso=wide", "torso must be one of"),
         ("nonsense=1", "unknown config field"),
+        ("network.lr=1", "unknown config field"),
         ("num_envs=3.5", "expects an integer"),
         ("collision_free=maybe", "expects a boolean"),
         ("gamma=1.0", "gamma must be in"),
         ("lr", "expects key=value"),
         ("env_steps_per_update=7", "must divide one another"),
-        ("per_scheme=sumtree", "per_scheme must be"),
+        ("scheme=sumtree", "scheme must be one of"),
         ("rank_every=0", "rank_every must be >= 1"),
+        ("lr=nan", "lr must be finite"),
+        ("off_step=0", "off_step must be >= 1"),
     ],
 )
 def test_bad_values_raise_clear_errors(assignment, message):
@@ -73,25 +88,82 @@ def test_bad_values_raise_clear_errors(assignment, message):
         apply_overrides(get_config("cpu"), [assignment])
 
 
-def test_unknown_config_name():
-    with pytest.raises(ValueError, match="unknown config 'nope'"):
-        get_config("nope")
-    with pytest.raises(ValueError, match="unknown TrainConfig field"):
-        get_config("cpu", bogus=1)
+@pytest.mark.parametrize(
+    "part, field, value, message",
+    [
+        (ScheduleConfig, "num_envs", 10.5, "num_envs must be an integer"),
+        (ScheduleConfig, "num_envs", True, "num_envs must be an integer"),
+        (EnvConfig, "collision_free", "yes", "collision_free must be a bool"),
+        (EnvConfig, "collision_free", 1, "collision_free must be a bool"),
+        (OptimiserConfig, "lr", math.inf, "lr must be finite"),
+        (OptimiserConfig, "lr", "1e-3", "lr must be a number"),
+        (ReplayConfig, "gamma", math.nan, "gamma must be finite"),
+        (NetworkConfig, "torso", "wide", "torso must be one of"),
+        (ScheduleConfig, "eval_every_env_steps", 1.5, "eval_every_env_steps must be an integer"),
+    ],
+)
+def test_every_field_is_type_checked_when_given_programmatically(part, field, value, message):
+    with pytest.raises(ValueError, match=message):
+        part(**{field: value})
+
+
+def test_inf_only_where_it_means_something_and_ints_become_floats():
+    assert math.isinf(EnvConfig(reward_h=math.inf).reward_h)
+    with pytest.raises(ValueError, match="reward_l must be finite"):
+        EnvConfig(reward_l=math.inf)
+    lr = OptimiserConfig(lr=1).lr
+    assert lr == 1.0 and isinstance(lr, float)
 
 
 def test_all_problems_reported_at_once():
     with pytest.raises(ValueError) as info:
-        TrainConfig(lr=-1.0, n_step=0, gamma=2.0)
+        ReplayConfig(batch_size=2.5, n_step=0, gamma=2.0)
+    assert "batch_size" in str(info.value)  # type problems first
+    with pytest.raises(ValueError) as info:
+        ReplayConfig(n_step=0, gamma=2.0, q_floor=-1.0)
+    assert all(name in str(info.value) for name in ("n_step", "gamma", "q_floor"))
+    with pytest.raises(ValueError) as info:
+        TrainConfig.from_dict({"optimiser": {"lr": -1.0}, "replay": {"n_step": 0}, "schedule": {"bogus": 1}})
     text = str(info.value)
-    assert "lr" in text and "n_step" in text and "gamma" in text
+    assert "lr" in text and "n_step" in text and "bogus" in text
+
+
+def test_old_flat_config_json_still_loads():
+    """A config.json written before the parts existed: flat fields, 0 meaning off."""
+    flat = dict(name="cpu", seed=1, env_preset="large", reward_l=1.0, reward_h=25.0, max_steps=0, collision_free=True,
+                algorithm="rainbow", torso="shallow", lr=2.5e-4, max_grad_norm=10.0, huber_delta=0.0, gamma=0.97,
+                n_step=3, batch_size=64, buffer_size=160_000, per_scheme="proportional", priority_alpha=0.5,
+                num_envs=32, total_env_steps=960_000, learning_starts=10_000, env_steps_per_update=16,
+                exploration="entropy", theta0=0.0, theta_final=0.02, theta_decay_steps=480_000,
+                exploration_off_step=768_000, noisy_acting_off_with_exploration=True, eval_every_env_steps=100_000,
+                checkpoint_every_chunks=10, v_min=-5.0, v_max=35.0, target_update_period=1000)
+    config = TrainConfig.from_json(json.dumps(flat))
+    assert config == dataclasses.replace(get_config("cpu"), seed=1)
+    with pytest.raises(ValueError, match="unknown TrainConfig field.*wobble"):
+        TrainConfig.from_dict({**flat, "wobble": 1})
+
+
+def test_parse_value_by_annotation():
+    assert parse_value("x", tuple[int, int, int], "(16, 16, 24)") == (16, 16, 24)
+    assert parse_value("x", int, "1e6") == 1_000_000
+    with pytest.raises(ValueError, match="x expects a tuple"):
+        parse_value("x", tuple[int, ...], "(1,")
+
+
+def test_unknown_config_name():
+    with pytest.raises(ValueError, match="unknown config 'nope'"):
+        get_config("nope")
+    with pytest.raises(ValueError, match="unknown TrainConfig part"):
+        get_config("cpu", bogus=dict(x=1))
+    with pytest.raises(ValueError, match="unknown TrainConfig field"):
+        get_config("cpu", replay=dict(bogus=1))
 
 
 def test_cli_resolves_preset_steps_seed_and_sets(tmp_path):
     args = build_parser().parse_args(["--config", "tiny", "--out", str(tmp_path / "run"), "--steps", "8000",
-                                      "--seed", "3", "--set", "lr=1e-4", "--set", "n_step=5"])
+                                      "--seed", "3", "--set", "lr=1e-4", "--set", "replay.n_step=5"])
     config, resuming = resolve_config(args)
     assert not resuming
-    assert (config.total_env_steps, config.seed, config.lr, config.n_step) == (8000, 3, 1e-4, 5)
+    assert (config.schedule.total_env_steps, config.seed, config.optimiser.lr, config.replay.n_step) == (8000, 3, 1e-4, 5)
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--config", "unknown", "--out", "x"])

@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 
 from agents.policies import lawn_mower, random_policy
-from experiments import evaluate as ev
+from agents import evaluation as ev
+from agents.reports import table
+from experiments import evaluate as cli
 from mapping_jax.env import init_state, step
 from mapping_jax.litter import place_litter
 from mapping_jax.maps import MapBank
@@ -97,7 +99,7 @@ def test_results_shapes_and_summary(maps):
     assert s["end"]["mean"] == pytest.approx(r.litter_found[:, -1].mean())
     assert s["end"]["percent"] == pytest.approx(100 * r.litter_found[:, -1].mean() / PARAMS.litter_count)
     assert s["end"]["min"] == r.litter_found[:, -1].min()
-    text = ev.table([r])
+    text = table([r])
     assert "random" in text and f"{s['end']['mean']:.1f}" in text
 
 
@@ -113,14 +115,14 @@ def test_protocol_forbids_collisions(maps):
 
 
 def test_load_agent_names_and_errors(tmp_path):
-    assert ev.load_agent("lawnmower", PARAMS).start == "corner"
-    assert ev.load_agent("greedy+breaker", PARAMS).name == "greedy+breaker"
-    assert ev.load_agent("random", PARAMS, breaker=True).name == "random+breaker"
+    assert cli.load_agent("lawnmower", PARAMS).start == "corner"
+    assert cli.load_agent("greedy+breaker", PARAMS).name == "greedy+breaker"
+    assert cli.load_agent("random", PARAMS, breaker=True).name == "random+breaker"
     with pytest.raises(FileNotFoundError, match="neither a built-in"):
-        ev.load_agent(str(tmp_path / "missing"), PARAMS)
+        cli.load_agent(str(tmp_path / "missing"), PARAMS)
     (tmp_path / "file.txt").write_text("x")
     with pytest.raises(ValueError, match="run directory"):
-        ev.load_agent(str(tmp_path / "file.txt"), PARAMS)
+        cli.load_agent(str(tmp_path / "file.txt"), PARAMS)
 
 
 def test_cli_writes_metrics_csv_and_plots(tmp_path):
@@ -132,7 +134,7 @@ def test_cli_writes_metrics_csv_and_plots(tmp_path):
     for n in range(2):  # two heat-map images
         Image.fromarray(rng.integers(0, 255, (20, 20)).astype(np.uint8)).save(folder / f"map{n}.png")
     out = tmp_path / "out"
-    metrics = ev.main([
+    metrics = cli.main([
         "--compare", "lawnmower", "random", "--preset", "small", "--maps", str(folder),
         "--set", "grid_shape=(10, 10, 24)", "--set", "n_beams=5",
         "--episodes", "2", "--steps", "6", "--seed", "1", "--out", str(out), "--no-progress", "--gif",

@@ -40,10 +40,15 @@ def test_weighted_td_loss_matches_eq23_and_huber():
     np.testing.assert_array_equal(g_w, 0.0)
 
 
-def test_q_normalised_td_error_eq31_with_floor():
+def test_priority_signal_eq31_with_floor():
     td = jnp.array([1.0, -2.0, 0.5, 0.5])
     q = jnp.array([2.0, -4.0, 0.0, 1e-5])
-    np.testing.assert_allclose(losses.q_normalised_td_error(td, q, q_floor=0.1), [0.5, -0.5, 5.0, 5.0], rtol=1e-6)
+    item_loss = jnp.array([3.0, 1.0, 2.0, 4.0])
+    signal = lambda kind: np.asarray(losses.priority_signal(kind, td, q, item_loss, q_floor=0.1))
+    np.testing.assert_allclose(signal("q_normalised"), [0.5, 0.5, 5.0, 5.0], rtol=1e-6)
+    np.testing.assert_array_equal(signal("td"), [1.0, 2.0, 0.5, 0.5])
+    np.testing.assert_array_equal(signal("loss"), item_loss)
+    np.testing.assert_array_equal(signal("uniform"), 1.0)
 
 
 def test_categorical_projection_by_hand_with_three_atoms():

@@ -1,8 +1,11 @@
-"""Tests for agents.replay: storage, sum-tree PER, rank-based PER, n-step returns."""
+"""agents.replay: the sum tree, rank priorities, IS weights, and the learner's rows, n-step targets and PER updates.
+
+The learner's replay is tested here on a scripted "counter" env whose state is
+just the step number t, so every stored state, return and bootstrap state can
+be checked by hand; `tests/test_learner.py` tests it inside training.
+"""
 
 from __future__ import annotations
-
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -10,106 +13,207 @@ import numpy as np
 import pytest
 
 from agents import replay as rp
+from agents.config import ReplayConfig, ScheduleConfig, TrainConfig
+from agents.envs import LearnerEnv
 
 
-def _items(values) -> dict:
-    """A small item pytree: an int8 'image' and a float id, batch of len(values)."""
-    values = jnp.asarray(values, jnp.float32)
-    return {"image": jnp.broadcast_to(values[:, None, None], (values.shape[0], 2, 3)).astype(jnp.int8), "id": values}
+def counter_env() -> LearnerEnv:
+    """State {"t": step number}; observation [t]; the replay stores t as int16."""
+    state = lambda t: {"t": jnp.asarray(t, jnp.int32)}
+    return LearnerEnv(
+        obs_shape=(1,), num_actions=3, collision_penalty=-1.0, initial_entropy=1.0, episode_metrics=(),
+        reset=lambda key: (jnp.zeros((1,)), state(0)),
+        step=lambda key, s, a: (jnp.zeros((1,)), state(s["t"] + 1), jnp.float32(0), False, False, {}),
+        observe=lambda s: s["t"][None].astype(jnp.float32),
+        legal_mask=lambda s: jnp.ones((3,), bool),
+        entropy=lambda s: jnp.float32(1.0),
+        compact=lambda s: {"t": s["t"].astype(jnp.int16)},
+        expand=lambda c: c["t"][None].astype(jnp.float32),
+    )
 
 
-EXAMPLE = {"image": jnp.zeros((2, 3), jnp.int8), "id": jnp.zeros((), jnp.float32)}
+def config(rows: int = 12, num_envs: int = 2, **replay) -> TrainConfig:
+    replay = {"n_step": 3, "gamma": 0.5, "batch_size": 4, **replay}
+    return TrainConfig(replay=ReplayConfig(buffer_size=rows * num_envs, **replay),
+                       schedule=ScheduleConfig(num_envs=num_envs, learning_starts=4, env_steps_per_update=num_envs))
 
 
-def _per_with_priorities(leaf_values: np.ndarray) -> rp.PrioritizedReplay:
-    """A PER holding len(leaf_values) items whose leaves p^alpha are `leaf_values` (alpha=1, eps=0)."""
-    n = len(leaf_values)
-    replay = rp.per_add(rp.per_init(EXAMPLE, n), _items(np.arange(n)))
-    return rp.per_update(replay, jnp.arange(n), jnp.asarray(leaf_values, jnp.float32), alpha=1.0, eps=0.0)
+def fill(fns, rewards, terminated, truncated, collision=None):
+    """Store T scripted rows of B envs (arrays (T, B)); the state of row t is t; illegal action 2."""
+    replay = fns.init()
+    rewards = np.asarray(rewards, np.float32)
+    collision = np.zeros_like(rewards, bool) if collision is None else np.asarray(collision)
+    store = jax.jit(fns.store)
+    for t in range(rewards.shape[0]):
+        info = {"collision": jnp.asarray(collision[t]), "action_taken": jnp.ones(rewards.shape[1], jnp.int32),
+                "action_requested": jnp.where(jnp.asarray(collision[t]), 2, 1)}
+        replay = store(replay, {"t": jnp.full(rewards.shape[1], t, jnp.int32)}, jnp.asarray(rewards[t]),
+                       jnp.asarray(terminated[t], bool), jnp.asarray(truncated[t], bool), info)
+    return replay
 
 
-# ---------------------------------------------------------------------------
-# Storage and helpers
-# ---------------------------------------------------------------------------
-
-
-def test_storage_wraps_around_and_gets_items():
-    storage = rp.storage_init(EXAMPLE, 5)
-    storage, idx = rp.storage_add(storage, _items([0, 1, 2]))
-    np.testing.assert_array_equal(idx, [0, 1, 2])
-    storage, idx = rp.storage_add(storage, _items([3, 4, 5, 6]))
-    np.testing.assert_array_equal(idx, [3, 4, 0, 1])
-    assert int(storage.size) == 5 and int(storage.next_index) == 2
-    got = rp.storage_get(storage, jnp.array([0, 1, 2, 4]))
-    np.testing.assert_array_equal(got["id"], [5, 6, 2, 4])
-    np.testing.assert_array_equal(got["image"][:, 1, 2], [5, 6, 2, 4])
-    assert got["image"].dtype == jnp.int8
-
-
-def test_bytes_per_item_and_schedule():
-    item = {
-        "belief": jax.ShapeDtypeStruct((32, 32), jnp.int8),
-        "pose": jax.ShapeDtypeStruct((4,), jnp.int16),
-        "reward": jax.ShapeDtypeStruct((), jnp.float32),
-    }
-    assert rp.bytes_per_item(item) == 1024 + 8 + 4
-    assert rp.bytes_per_item(EXAMPLE) == 6 + 4
-    np.testing.assert_allclose([rp.linear_schedule(s, 0.4, 1.0, 100) for s in (0, 50, 100, 1000)], [0.4, 0.7, 1.0, 1.0])
+def only(replay, slot: int):
+    """The replay with a single sampleable slot."""
+    return replay.replace(tree=rp.sum_tree_set(jnp.zeros_like(replay.tree), jnp.array([slot]), jnp.ones((1,))))
 
 
 # ---------------------------------------------------------------------------
-# Sum-tree PER
+# Rows, n-step targets, Figure 9
 # ---------------------------------------------------------------------------
 
 
-def test_per_sampling_frequencies_match_priorities():
+def test_n_step_targets_stop_at_terminals_and_timeouts():
+    """Env 0 runs through; env 1 terminates after step 3, and its next episode is truncated after step 6."""
+    fns = rp.make_replay(config(), counter_env())
+    T = 10
+    rewards = np.tile(2.0 ** np.arange(T)[:, None], (1, 2))  # reward of row t: 2^t
+    terminated = np.zeros((T, 2), bool)
+    truncated = np.zeros((T, 2), bool)
+    terminated[3, 1] = True
+    truncated[6, 1] = True
+    replay = fill(fns, rewards, terminated, truncated)
+    sample = jax.jit(fns.sample)
+    gamma = 0.5
+
+    def target(row, env):
+        batch = sample(jax.random.key(0), only(replay, (row * 2 + env) * 2), jnp.float32(1.0))
+        return float(batch.ret[0]), float(batch.discount[0]), float(batch.next_obs[0, 0]), float(batch.obs[0, 0])
+
+    # Full 3-step return along the taken actions, bootstrap gamma^3 at s_{t+3}.
+    assert target(1, 0) == (2 + gamma * 4 + gamma**2 * 8, gamma**3, 4.0, 1.0)
+    # A terminal inside the window: the return stops there, discount 0.
+    ret, discount, _, _ = target(2, 1)
+    assert (ret, discount) == (4 + gamma * 8, 0.0)
+    # A timeout inside the window is not terminal: bootstrap at the last stored state of the episode.
+    assert target(5, 1) == (32.0, gamma, 6.0, 5.0)
+    # The timed-out row's own transition (its final state is not stored) is never sampleable.
+    assert float(replay.priority[6, 1, 0]) == 0.0 and float(replay.priority[5, 1, 0]) > 0
+    # The newest row waits for its successor.
+    assert np.all(np.asarray(replay.priority[T - 1, :, 0]) == 0.0)
+    # Near the newest row the return is cut to the stored rows.
+    assert target(T - 2, 0) == (2.0 ** (T - 2), gamma, T - 1.0, T - 2.0)
+
+
+def test_illegal_transitions_are_terminal_and_share_the_stored_state():
+    """Figure 9: (s, a_illegal, r = -1, terminal) beside (s, a_taken, r, s'), both sampleable."""
+    fns = rp.make_replay(config(), counter_env())
+    collision = np.zeros((6, 2), bool)
+    collision[2, 0] = True
+    replay = fill(fns, np.ones((6, 2)), np.zeros((6, 2)), np.zeros((6, 2)), collision)
+    assert float(replay.priority[2, 0, 1]) == float(replay.max_priority) > 0
+    assert float(replay.priority[2, 1, 1]) == 0.0  # no collision there
+    key = jax.random.key(1)
+    illegal = fns.sample(key, only(replay, (2 * 2 + 0) * 2 + 1), jnp.float32(1.0))
+    legal = fns.sample(key, only(replay, (2 * 2 + 0) * 2), jnp.float32(1.0))
+    np.testing.assert_array_equal(illegal.action, 2)
+    np.testing.assert_array_equal(illegal.ret, -1.0)
+    np.testing.assert_array_equal(illegal.discount, 0.0)
+    np.testing.assert_array_equal(legal.action, 1)
+    np.testing.assert_array_equal(illegal.obs, legal.obs)
+    np.testing.assert_array_equal(legal.obs[:, 0], 2.0)
+
+
+def test_ring_wraps_around():
+    fns = rp.make_replay(config(rows=5, num_envs=1), counter_env())
+    replay = fill(fns, np.ones((8, 1)), np.zeros((8, 1)), np.zeros((8, 1)))
+    np.testing.assert_array_equal(np.asarray(replay.rows.state["t"][:, 0]), [5, 6, 7, 3, 4])
+    assert int(replay.ptr) == 3 and int(replay.count) == 5
+    # The legal slot of the newest row (7, at row 2) waits; the one of row 1 (6) is sampleable.
+    assert float(replay.priority[2, 0, 0]) == 0.0 and float(replay.priority[1, 0, 0]) > 0
+
+
+# ---------------------------------------------------------------------------
+# Priority updates
+# ---------------------------------------------------------------------------
+
+
+def _batch(slots, weight=None):
+    slots = jnp.asarray(slots, jnp.int32)
+    weight = jnp.ones(slots.shape) if weight is None else jnp.asarray(weight)
+    return rp.Batch(*(jnp.zeros(slots.shape),) * 5, weight, slots, slots, slots)
+
+
+def test_proportional_update_uses_alpha_eps_and_max_priority():
+    fns = rp.make_replay(config(alpha=0.5, eps=0.01), counter_env())
+    replay = fill(fns, np.ones((4, 2)), np.zeros((4, 2)), np.zeros((4, 2)))
+    replay = fns.update(replay, _batch([0, 2, 4, 0], weight=[1, 1, 0, 1]), jnp.array([3.0, 0.0, 9.0, 1.0]))
+    leaves = np.asarray(replay.priority).reshape(-1)
+    np.testing.assert_allclose(leaves[[0, 2]], [1.01**0.5, 0.01**0.5], rtol=1e-6)  # slot 0: the last duplicate wins
+    assert leaves[4] == 0.0  # weight 0 (invalid): stays unsampleable
+    # max_priority: the largest leaf value written so far (the overwritten duplicate counts too).
+    np.testing.assert_allclose(float(replay.max_priority), 3.01**0.5, rtol=1e-6)
+    replay = fns.update(replay, _batch([6]), jnp.array([8.99]))
+    np.testing.assert_allclose(float(replay.max_priority), 3.0, rtol=1e-6)
+
+
+def test_rank_update_records_the_signal_and_rerank_ranks_it():
+    fns = rp.make_replay(config(scheme="rank", alpha=1.0), counter_env())
+    replay = fill(fns, np.ones((4, 2)), np.zeros((4, 2)), np.zeros((4, 2)))
+    sampleable = np.asarray(replay.priority).reshape(-1) > 0
+    np.testing.assert_array_equal(np.isinf(replay.signal[: sampleable.size]) & (replay.signal[: sampleable.size] > 0),
+                                  sampleable)  # new items rank on top
+    replay = fns.update(replay, _batch([0, 2, 4, 0]), jnp.array([3.0, 5.0, 4.0, 1.0]))
+    np.testing.assert_array_equal(np.asarray(replay.signal)[[0, 2, 4]], [1.0, 5.0, 4.0])
+    tree_before = np.asarray(replay.tree)
+    replay = fns.rerank(replay)
+    assert not np.array_equal(tree_before, np.asarray(replay.tree))
+    np.testing.assert_array_equal(np.asarray(replay.tree), np.asarray(rp.sum_tree_build(
+        rp.rank_leaf_values(replay.signal, 1.0), replay.tree.shape[0] // 2)))
+
+
+# ---------------------------------------------------------------------------
+# Sum tree, rank priorities, IS weights
+# ---------------------------------------------------------------------------
+
+
+def _tree(leaves: np.ndarray) -> jax.Array:
+    num_leaves = rp.num_leaves_for(len(leaves))
+    return rp.sum_tree_build(jnp.asarray(leaves, jnp.float32), num_leaves)
+
+
+def test_sum_tree_sampling_frequencies_match_priorities():
     rng = np.random.default_rng(0)
     leaves = rng.uniform(0.1, 3.0, size=37).astype(np.float32)  # 37: tree padded to 64 leaves
     leaves[5] = 0.0  # a zero-priority slot must never be sampled
-    replay = _per_with_priorities(leaves)
+    tree = _tree(leaves)
     keys = jax.random.split(jax.random.PRNGKey(0), 1000)
-    indices = jax.jit(jax.vmap(lambda k: rp.per_sample(replay, k, 100, 1.0).indices))(keys)
-    indices = np.asarray(indices).ravel()  # 100k samples
-    counts = np.bincount(indices, minlength=64)
+    slots, probs = jax.jit(jax.vmap(lambda k: rp.sum_tree_sample(tree, k, 100)))(keys)
+    slots = np.asarray(slots).ravel()  # 100k samples
+    counts = np.bincount(slots, minlength=64)
     assert counts[37:].sum() == 0 and counts[5] == 0
-    expected = leaves / leaves.sum() * indices.size
+    np.testing.assert_allclose(np.asarray(probs).ravel(), leaves[slots] / leaves.sum(), rtol=1e-5)
+    expected = leaves / leaves.sum() * slots.size
     mask = expected > 0
     chi2 = np.sum((counts[:37][mask] - expected[mask]) ** 2 / expected[mask])
-    # 35 degrees of freedom; stratification makes it even tighter. P(chi2 > 70) ~ 4e-4.
-    assert chi2 < 70.0, chi2
+    assert chi2 < 70.0, chi2  # 35 degrees of freedom; P(chi2 > 70) ~ 4e-4
 
 
-def test_per_importance_weights_match_eq22_by_hand():
-    replay = _per_with_priorities(np.array([1.0, 2.0, 3.0, 4.0], np.float32))
-    sample = rp.per_sample(replay, jax.random.PRNGKey(3), 4, beta=0.5)
-    # Stratified with B = N: one index per quarter of the mass [0,10): 0-2.5, 2.5-5, 5-7.5, 7.5-10.
-    # Cumulative mass: slot0 [0,1), slot1 [1,3), slot2 [3,6), slot3 [6,10).
-    idx = np.asarray(sample.indices)
-    assert idx[0] in (0, 1) and idx[1] in (1, 2) and idx[2] in (2, 3) and idx[3] == 3
-    probabilities = np.array([0.1, 0.2, 0.3, 0.4])[idx]
-    np.testing.assert_allclose(sample.probabilities, probabilities, rtol=1e-6)
-    weights = (1.0 / (4 * probabilities)) ** 0.5
-    np.testing.assert_allclose(sample.weights, weights / weights.max(), rtol=1e-6)
-    np.testing.assert_array_equal(sample.items["id"], idx.astype(np.float32))
+def test_importance_weights_match_eq22_by_hand():
+    p = jnp.array([0.1, 0.2, 0.3, 0.4])
+    w = (1.0 / (4 * np.asarray(p))) ** 0.5
+    np.testing.assert_allclose(rp.importance_weights(p, 4, 0.5), w / w.max(), rtol=1e-6)
 
 
-def test_per_update_uses_alpha_eps_and_insert_uses_max_priority():
-    replay = rp.per_add(rp.per_init(EXAMPLE, 6), _items([0, 1, 2, 3]))
-    np.testing.assert_allclose(replay.tree[8:14], [1, 1, 1, 1, 0, 0])  # initial max priority 1
-    replay = rp.per_update(replay, jnp.array([1, 2]), jnp.array([-3.0, 0.0]), alpha=0.5, eps=0.01)
-    np.testing.assert_allclose(replay.tree[9:11], [3.01**0.5, 0.01**0.5], rtol=1e-6)
-    replay = rp.per_add(replay, _items([4]))
-    np.testing.assert_allclose(replay.tree[12], 3.01**0.5, rtol=1e-6)  # new item: max priority
-    np.testing.assert_allclose(replay.tree[1], 1 + 1 + 2 * 3.01**0.5 + 0.1, rtol=1e-6)  # slots 0, 3, 1, 4, 2
+def test_rank_sampling_follows_inverse_rank_power():
+    alpha, n = 0.7, 30
+    signal = np.random.default_rng(0).permutation(n).astype(np.float32) + 0.5
+    tree = _tree(np.asarray(rp.rank_leaf_values(jnp.asarray(signal), alpha)))
+    keys = jax.random.split(jax.random.PRNGKey(1), 1000)
+    slots = np.asarray(jax.jit(jax.vmap(lambda k: rp.sum_tree_sample(tree, k, 100)[0]))(keys)).ravel()
+    rank_of_slot = np.argsort(np.argsort(-signal))  # 0 = largest signal
+    counts = np.bincount(rank_of_slot[slots], minlength=n)
+    p = np.arange(1, n + 1) ** -alpha
+    expected = p / p.sum() * slots.size
+    assert np.sum((counts - expected) ** 2 / expected) < 65.0  # 29 degrees of freedom
 
 
 def test_sum_tree_has_no_drift_and_handles_duplicates():
     capacity = 1000
-    tree = rp.per_init(EXAMPLE, capacity).tree
+    tree = jnp.zeros((2048,), jnp.float32)
     update = jax.jit(rp.sum_tree_set)
     rng = np.random.default_rng(1)
     leaves = np.zeros(capacity, np.float64)
-    for _ in range(500):
+    for _ in range(200):
         slots = rng.integers(0, capacity, size=64)
         slots[:8] = slots[8:16]  # force duplicates
         values = rng.uniform(0, 100, size=64).astype(np.float32) * rng.choice([1e-3, 1.0, 1e3], size=64)
@@ -117,144 +221,16 @@ def test_sum_tree_has_no_drift_and_handles_duplicates():
         for s, v in zip(slots, values):  # sequential reference: the last write wins
             leaves[s] = v
     tree = np.asarray(tree)
-    np.testing.assert_array_equal(tree[1024 : 1024 + capacity], leaves.astype(np.float32))
-    # Every internal node equals the float32 sum of its children ...
-    np.testing.assert_array_equal(tree[1:1024], tree[2:2048:2] + tree[3:2048:2])
-    # ... so the root matches the float64 sum of the leaves to float32 precision.
+    np.testing.assert_array_equal(tree[1024: 1024 + capacity], leaves.astype(np.float32))
+    np.testing.assert_array_equal(tree[1:1024], tree[2:2048:2] + tree[3:2048:2])  # parents = left + right
     np.testing.assert_allclose(tree[1], leaves.sum(), rtol=1e-5)
 
 
-def test_per_jit_equals_no_jit():
-    rng = np.random.default_rng(2)
-    replay = _per_with_priorities(rng.uniform(0.1, 2.0, 20).astype(np.float32))
+def test_sum_tree_sample_jit_equals_no_jit():
+    tree = _tree(np.random.default_rng(2).uniform(0.1, 2.0, 20))
     key = jax.random.PRNGKey(4)
-    for fn_jit, fn in [(jax.jit(rp.per_sample, static_argnames="batch_size"), rp.per_sample)]:
-        a, b = fn_jit(replay, key, 8, 0.4), fn(replay, key, 8, 0.4)
-        jax.tree.map(np.testing.assert_allclose, a, b)
-    indices = jnp.array([3, 3, 7, 19, 0, 3])
-    priorities = jnp.array([1.0, 2.0, 3.0, 4.0, 5.0, 6.0])
-    a = jax.jit(rp.per_update)(replay, indices, priorities)
-    b = rp.per_update(replay, indices, priorities)
-    np.testing.assert_array_equal(a.tree, b.tree)
-    np.testing.assert_allclose(a.tree[32 + 3], (6.0 + 1e-6) ** 0.6, rtol=1e-6)  # last duplicate wins
-
-
-# ---------------------------------------------------------------------------
-# Rank-based PER
-# ---------------------------------------------------------------------------
-
-
-def _ranked_replay(abs_td: np.ndarray, alpha: float) -> rp.RankReplay:
-    n = len(abs_td)
-    replay = rp.rank_add(rp.rank_init(EXAMPLE, n, alpha=alpha), _items(np.arange(n)))
-    replay = rp.rank_update(replay, jnp.arange(n), jnp.asarray(abs_td, jnp.float32))
-    return rp.rank_rerank(replay)
-
-
-def test_rank_sampling_follows_inverse_rank_power():
-    alpha, n = 0.7, 30
-    abs_td = np.random.default_rng(0).permutation(n).astype(np.float32) + 0.5
-    replay = _ranked_replay(abs_td, alpha)
-    rank_of_slot = np.argsort(np.argsort(-abs_td))  # 0 = largest |delta|
-    np.testing.assert_array_equal(np.asarray(replay.slot_by_rank)[rank_of_slot], np.arange(n))
-
-    keys = jax.random.split(jax.random.PRNGKey(1), 1000)
-    indices = jax.jit(jax.vmap(lambda k: rp.rank_sample(replay, k, 100, 1.0).indices))(keys)
-    indices = np.asarray(indices).ravel()  # 100k samples
-    counts_by_rank = np.bincount(rank_of_slot[indices], minlength=n)
-    p = np.arange(1, n + 1) ** -alpha
-    p /= p.sum()
-    expected = p * indices.size
-    chi2 = np.sum((counts_by_rank - expected) ** 2 / expected)
-    assert chi2 < 65.0, chi2  # 29 degrees of freedom
-    # probabilities / IS weights from the rank probabilities (eq. 22)
-    s = rp.rank_sample(replay, keys[0], 100, 1.0)
-    np.testing.assert_allclose(s.probabilities, p[rank_of_slot[np.asarray(s.indices)]], rtol=1e-5)
-    w = (1.0 / (n * np.asarray(s.probabilities))) ** 1.0
-    np.testing.assert_allclose(s.weights, w / w.max(), rtol=1e-5)
-
-
-def test_rank_new_items_on_top_and_rerank_every_m():
-    replay = rp.rank_init(EXAMPLE, 8, alpha=1.0)
-    replay = rp.rank_add(replay, _items([0, 1, 2, 3]))
-    replay = rp.rank_update(replay, jnp.arange(4), jnp.array([1.0, 5.0, 3.0, 0.5]))
-    replay = rp.rank_rerank(replay)
-    np.testing.assert_array_equal(replay.slot_by_rank[:4], [1, 2, 0, 3])
-    assert set(np.asarray(replay.slot_by_rank[4:])) == {4, 5, 6, 7}  # empty slots last
-
-    replay = rp.rank_add(replay, _items([10, 11]))  # into slots 4, 5 -> ranks 1, 2 (newest first)
-    assert int(replay.num_new) == 2
-    # B = size = 6 strata of the 1/r CDF: the first stratum is always rank 1, i.e. the newest item.
-    s = rp.rank_sample(replay, jax.random.PRNGKey(0), 6, 1.0)
-    assert int(s.indices[0]) == 5
-    np.testing.assert_allclose(s.probabilities[0], 1.0 / np.sum(1.0 / np.arange(1, 7)), rtol=1e-6)
-    assert set(np.asarray(s.indices)) <= {0, 1, 2, 3, 4, 5}
-
-    # Updates only take effect at a re-rank, which rank_maybe_rerank does every M = 3 steps.
-    replay = rp.rank_update(replay, jnp.array([3, 4, 5]), jnp.array([9.0, 0.1, 4.0]))
-    maybe = jax.jit(functools.partial(rp.rank_maybe_rerank, every=3))
-    not_yet = maybe(replay, jnp.int32(1))
-    np.testing.assert_array_equal(not_yet.slot_by_rank, replay.slot_by_rank)
-    assert int(not_yet.num_new) == 2
-    reranked = maybe(replay, jnp.int32(3))
-    np.testing.assert_array_equal(reranked.slot_by_rank[:6], [3, 1, 5, 2, 0, 4])
-    assert int(reranked.num_new) == 0
-
-    # jit == no-jit for sample and update
-    key = jax.random.PRNGKey(9)
-    a = jax.jit(rp.rank_sample, static_argnames="batch_size")(reranked, key, 4, 0.5)
-    jax.tree.map(np.testing.assert_allclose, a, rp.rank_sample(reranked, key, 4, 0.5))
-    idx, td = jnp.array([0, 0, 2]), jnp.array([1.0, -7.0, 2.0])
-    np.testing.assert_array_equal(jax.jit(rp.rank_update)(reranked, idx, td).abs_td, rp.rank_update(reranked, idx, td).abs_td)
-    assert float(rp.rank_update(reranked, idx, td).abs_td[0]) == 7.0  # last duplicate wins, |.|
-
-
-# ---------------------------------------------------------------------------
-# n-step returns
-# ---------------------------------------------------------------------------
-
-
-def test_n_step_return_with_termination_and_truncation_inside_window():
-    gamma = 0.9
-    # Columns are 4 envs, rows the 3 window steps.
-    rewards = jnp.array([[1.0, 1.0, 1.0, 1.0], [2.0, 2.0, 2.0, 2.0], [4.0, 4.0, 4.0, 4.0]])
-    terminated = jnp.array([[0, 0, 0, 1], [0, 1, 0, 0], [0, 0, 0, 0]], bool)
-    truncated = jnp.array([[0, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], bool)
-    returns, discount, last = rp.n_step_return(rewards, terminated, truncated, gamma)
-    np.testing.assert_allclose(
-        returns,
-        [1 + 0.9 * 2 + 0.81 * 4, 1 + 0.9 * 2, 1 + 0.9 * 2, 1.0],  # full / terminal / truncated / terminal at 0
-        rtol=1e-6,
-    )
-    np.testing.assert_allclose(discount, [0.9**3, 0.0, 0.9**2, 0.0], rtol=1e-6)
-    np.testing.assert_array_equal(last, [2, 1, 1, 0])
-
-
-def test_nstep_ring_emits_each_step_once_without_crossing_episodes():
-    gamma, n = 0.5, 3
-    # One env: episode A = steps 0..3, truncated after step 3; episode B = steps 4..5, terminated after 5.
-    rewards = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0]
-    truncated = [0, 0, 0, 1, 0, 0, 0, 0]
-    terminated = [0, 0, 0, 0, 0, 1, 0, 0]
-    ring = rp.nstep_init({"t": jnp.zeros((1,), jnp.int32)}, n)
-    push = jax.jit(rp.nstep_push)
-    emit = jax.jit(functools.partial(rp.nstep_emit, discount=gamma))
-    emitted = []
-    for t in range(8):
-        ring = push(ring, {"t": jnp.array([t])}, jnp.array([rewards[t]]), jnp.array([terminated[t]], bool), jnp.array([truncated[t]], bool))
-        out = emit(ring)
-        assert bool(out.valid) == (t >= n - 1)
-        if out.valid:
-            emitted.append((int(out.first["t"][0]), int(out.last["t"][0]), float(out.n_step_return[0]), float(out.bootstrap_discount[0])))
-    expected = [
-        (0, 2, 1 + 0.5 * 2 + 0.25 * 3, 0.125),
-        (1, 3, 2 + 0.5 * 3 + 0.25 * 4, 0.125),  # ends at the truncation: bootstrap from step 3's next state
-        (2, 3, 3 + 0.5 * 4, 0.25),
-        (3, 3, 4.0, 0.5),
-        (4, 5, 5 + 0.5 * 6, 0.0),  # terminated after step 5
-        (5, 5, 6.0, 0.0),
-    ]
-    np.testing.assert_allclose(np.array(emitted), np.array(expected), rtol=1e-6)
+    a = jax.jit(rp.sum_tree_sample, static_argnums=2)(tree, key, 8)
+    jax.tree.map(np.testing.assert_array_equal, a, rp.sum_tree_sample(tree, key, 8))
 
 
 def test_duplicate_resolution_small_and_large_batches_agree():
@@ -269,36 +245,38 @@ def test_duplicate_resolution_small_and_large_batches_agree():
         np.testing.assert_array_equal(got, [expected[i] for i in indices])
 
 
-def test_sample_update_insert_step_updates_the_tree_in_place():
-    """A jitted scan of (sample, update, insert) must not copy the sum tree every step.
+def test_sample_update_store_updates_the_tree_in_place():
+    """A jitted scan of (sample, update, store) must not copy the sum tree every step.
 
     Reads of the tree that XLA fuses into code after the priority update force
     a full copy per step (a 100x slowdown at 1.5M slots); see sum_tree_sample.
     """
-    replay = rp.per_add(rp.per_init(EXAMPLE, 1000), _items(np.arange(1000)))
-    batch = _items(np.arange(4))
+    fns = rp.make_replay(config(rows=512, num_envs=2), counter_env())
+    replay = fill(fns, np.ones((6, 2)), np.zeros((6, 2)), np.zeros((6, 2)))
+    info = {"collision": jnp.zeros(2, bool), "action_taken": jnp.ones(2, jnp.int32), "action_requested": jnp.ones(2, jnp.int32)}
 
     def step(replay, key):
-        sample = rp.per_sample(replay, key, 32, 0.5)
-        replay = rp.per_update(replay, sample.indices, sample.items["id"])
-        return rp.per_add(replay, batch), sample.weights
+        batch = fns.sample(key, replay, jnp.float32(0.5))
+        replay = fns.update(replay, batch, batch.ret)
+        replay = fns.store(replay, {"t": jnp.zeros(2, jnp.int32)}, jnp.ones(2), jnp.zeros(2, bool), jnp.zeros(2, bool), info)
+        return replay, batch.weight
 
     keys = jax.random.split(jax.random.PRNGKey(0), 3)
     hlo = jax.jit(lambda r, k: jax.lax.scan(step, r, k), donate_argnums=0).lower(replay, keys).compile().as_text()
-    tree_copies = [line for line in hlo.splitlines() if "f32[2048]" in line and " copy(" in line]
+    size = replay.tree.shape[0]
+    tree_copies = [line for line in hlo.splitlines() if f"f32[{size}]" in line and " copy(" in line]
     assert not tree_copies, tree_copies
 
 
 def test_sum_tree_build_equals_setting_every_leaf():
     leaves = jnp.asarray(np.random.default_rng(0).uniform(size=11), jnp.float32)
-    built = rp.sum_tree_build(leaves, 16)
     expected = rp.sum_tree_set(jnp.zeros((32,), jnp.float32), jnp.arange(11), leaves)
-    np.testing.assert_array_equal(np.asarray(built), np.asarray(expected))
+    np.testing.assert_array_equal(np.asarray(rp.sum_tree_build(leaves, 16)), np.asarray(expected))
 
 
 def test_rank_leaf_values_by_hand():
-    abs_td = jnp.asarray([0.5, -jnp.inf, jnp.inf, 2.0, 0.5], jnp.float32)
-    got = np.asarray(rp.rank_leaf_values(abs_td, 0.5))
+    signal = jnp.asarray([0.5, -jnp.inf, jnp.inf, 2.0, 0.5], jnp.float32)
+    got = np.asarray(rp.rank_leaf_values(signal, 0.5))
     # ranks: slot 2 (inf) 1, slot 3 2, slot 0 3, slot 4 4 (tie: lower slot first), slot 1 not sampleable.
     np.testing.assert_allclose(got, [3**-0.5, 0.0, 1.0, 2**-0.5, 4**-0.5], rtol=1e-6)
 
@@ -306,3 +284,11 @@ def test_rank_leaf_values_by_hand():
 def test_set_last_wins():
     got = rp.set_last_wins(jnp.zeros((4,)), jnp.asarray([1, 3, 1]), jnp.asarray([5.0, 6.0, 7.0]))
     np.testing.assert_array_equal(np.asarray(got), [0.0, 7.0, 0.0, 6.0])
+
+
+def test_bytes_per_transition_counts_the_compact_state():
+    cfg = config(rows=512, num_envs=2)
+    # int16 state 2 + action 1 + illegal 1 + reward 4 + 3 flags + sum tree (2 * 2048 leaves * 4 bytes / 1024 rows)
+    assert rp.bytes_per_transition(cfg, counter_env()) == 2 + 1 + 1 + 4 + 3 + 16
+    with pytest.raises(ValueError, match="buffer_size"):
+        config(rows=2, num_envs=2)

@@ -7,6 +7,7 @@
   contours with the path so far at several steps (Figure 20).
 * `plot_voxels`: 3D view of the ground truth with litter beside the belief (Figure 1).
 * `animate_episode`: a GIF of the belief and path over one episode.
+* `plot_training_curve`: a training run's episode metric, loss and validation results.
 
 Colours follow the paper: litter is grey in the ground truth; beliefs run
 from yellow (b = 0, no litter) to blue (b = 1, litter).
@@ -85,19 +86,40 @@ def plot_litter_overlay(curves: Mapping[str, np.ndarray], path: str | Path, tota
     return Path(path)
 
 
-def plot_learning_curve(
-    steps: Sequence[float], series: Mapping[str, Sequence[float]], path: str | Path, ylabel: str = "value"
-) -> Path:
-    """Plain lines of training statistics (e.g. validation litter found) against training steps."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
-    for name, values in series.items():
-        ax.plot(steps, values, label=name)
-    ax.set_xlabel("training step")
-    ax.set_ylabel(ylabel)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+def plot_training_curve(metrics: Sequence[Mapping], evals: Sequence[Mapping], path: str | Path,
+                        episode_metric: str = "litter_found") -> Path:
+    """Three panels against env steps: a training-episode metric, the loss, validation litter found.
+
+    metrics: the run's metrics.jsonl records; evals: its eval.jsonl records.
+    """
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    if metrics:
+        steps = np.array([m["env_steps"] for m in metrics])
+        values = np.array([m[episode_metric] for m in metrics], dtype=float)
+        ok = np.isfinite(values)
+        axes[0].plot(steps[ok], values[ok], ".", ms=3, alpha=0.5, label="per chunk")
+        if ok.sum() >= 5:
+            k = max(1, ok.sum() // 20)
+            smooth = np.convolve(values[ok], np.ones(k) / k, mode="valid")
+            axes[0].plot(steps[ok][k - 1:], smooth, "-", label=f"mean of {k}")
+        axes[0].set_title(f"training episodes: {episode_metric.replace('_', ' ')} at episode end")
+        axes[0].set_xlabel("env steps")
+        axes[0].legend()
+        axes[1].plot(steps, np.array([m["loss"] for m in metrics], dtype=float), "-", lw=1)
+        axes[1].set_title("loss")
+        axes[1].set_yscale("log")
+        axes[1].set_xlabel("env steps")
+    if evals:
+        steps = np.array([e["env_steps"] for e in evals], dtype=float)  # floats: scientific tick labels
+        axes[2].errorbar(steps, [e["end"]["mean"] for e in evals], yerr=[e["end"]["std"] for e in evals],
+                         fmt="o-", label="at end")
+        axes[2].errorbar(steps, [e["after_50"]["mean"] for e in evals], yerr=[e["after_50"]["std"] for e in evals],
+                         fmt="s-", label="after 50 steps")
+        axes[2].set_title("validation maps: litter found (greedy + breaker)")
+        axes[2].set_xlabel("env steps")
+        axes[2].legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
     return Path(path)
 

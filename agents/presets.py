@@ -1,0 +1,109 @@
+"""The paper's training runs and two practical ones, composed from config parts.
+
+    config = get_config("rainbow_large")                    # section 5.2, Table 1
+    config = get_config("cpu", schedule=dict(total_env_steps=2_000_000))
+
+Presets (`PRESETS`): section 5.1 `dddqn_small`, section 5.2 / Table 1
+`rainbow_large*` with the paper's hyper-parameters; `cpu`, tuned to learn
+within about an hour on a 2-core CPU (large env, collision-free, shallow
+torso, many parallel envs, larger learning rate, smaller buffer); `tiny`
+(seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
+section 4, Figures 7-8).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from agents.config import (PARTS, EnvConfig, ExplorationConfig, NetworkConfig, OptimiserConfig, ReplayConfig,
+                           ScheduleConfig, TrainConfig)
+
+# Shared by the paper's runs: 10M steps, theta decaying over 5M, a 1.5M rank-based PER buffer.
+_PAPER_REPLAY = ReplayConfig(buffer_size=1_500_000, batch_size=32, scheme="rank")
+_PAPER_SCHEDULE = ScheduleConfig(num_envs=8, total_env_steps=10_000_000, learning_starts=50_000,
+                                 env_steps_per_update=4)
+_PAPER_RAINBOW = TrainConfig(
+    env=EnvConfig(preset="large", reward_l=1.0, reward_h=25.0, collision_free=False),
+    network=NetworkConfig(algorithm="rainbow", torso="deep"),
+    optimiser=OptimiserConfig(lr=1e-6, target_update_period=8000),
+    replay=_PAPER_REPLAY,
+    exploration=ExplorationConfig(decay_steps=5_000_000, off_step=5_000_000),
+    schedule=_PAPER_SCHEDULE,
+)
+
+
+def _with(config: TrainConfig, **parts: dict[str, Any]) -> TrainConfig:
+    """`config` with some fields of some parts replaced: _with(c, env=dict(reward_h=10.0))."""
+    return dataclasses.replace(config, **{p: dataclasses.replace(getattr(config, p), **f) for p, f in parts.items()})
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # Section 5.1: DDDQN on the small map, l = 10, h = 100, Adam 1e-7, 800 steps, exploration never off.
+    "dddqn_small": _with(
+        _PAPER_RAINBOW,
+        env=dict(preset="small", reward_l=10.0, reward_h=100.0),
+        network=dict(algorithm="dddqn", torso="shallow"),
+        optimiser=dict(lr=1e-7),
+        replay=dict(n_step=1, priority="q_normalised"),
+        exploration=dict(off_step=None),
+    ),
+    # Section 5.2 / Table 1 (large map, l = 1). The base run is h = 25 with collisions terminal.
+    "rainbow_large": _PAPER_RAINBOW,
+    "rainbow_large_no_entropy": _with(_PAPER_RAINBOW, env=dict(reward_h=math.inf)),
+    "rainbow_large_h10": _with(_PAPER_RAINBOW, env=dict(reward_h=10.0)),
+    "rainbow_large_h100": _with(_PAPER_RAINBOW, env=dict(reward_h=100.0)),
+    "rainbow_large_shallow": _with(_PAPER_RAINBOW, env=dict(reward_h=100.0), network=dict(torso="shallow")),
+    "rainbow_large_collision_free": _with(_PAPER_RAINBOW, env=dict(collision_free=True)),
+    # Learns fast on a 2-core CPU: large env, collision-free, shallow torso, many envs, big lr.
+    "cpu": TrainConfig(
+        env=EnvConfig(preset="large", reward_l=1.0, reward_h=25.0, collision_free=True),
+        network=NetworkConfig(algorithm="rainbow", torso="shallow", v_min=-5.0, v_max=35.0),
+        optimiser=OptimiserConfig(lr=2.5e-4, adam_eps=1.5e-4, target_update_period=1000),
+        replay=ReplayConfig(buffer_size=160_000, batch_size=64, n_step=3, gamma=0.97),
+        exploration=ExplorationConfig(decay_steps=480_000, theta_final=0.02, off_step=768_000),
+        schedule=ScheduleConfig(num_envs=32, env_steps_per_update=16, learning_starts=10_000,
+                                total_env_steps=960_000,  # about 40 minutes at ~400 env steps/s on 2 cores
+                                iterations_per_chunk=250, eval_every_env_steps=100_000, checkpoint_every_chunks=10),
+    ),
+    # A few seconds of training: tests and smoke runs.
+    "tiny": TrainConfig(
+        env=EnvConfig(preset="large", collision_free=True),
+        network=NetworkConfig(algorithm="rainbow", torso="shallow"),
+        optimiser=OptimiserConfig(lr=1e-3, target_update_period=50),
+        replay=ReplayConfig(buffer_size=2_000, batch_size=16, n_step=3),
+        exploration=ExplorationConfig(decay_steps=2_000, off_step=3_000),
+        schedule=ScheduleConfig(num_envs=4, learning_starts=64, env_steps_per_update=4, total_env_steps=4_000,
+                                iterations_per_chunk=50, eval_every_env_steps=None, eval_episodes=2,
+                                checkpoint_every_chunks=1),
+    ),
+    # Section 4, Figures 7-8: coverage of a 2D obstacle grid, collision-free, shallow torso.
+    "coverage": TrainConfig(
+        env=EnvConfig(kind="coverage", layout="random", collision_free=True, max_steps=100),
+        network=NetworkConfig(algorithm="rainbow", torso="shallow", v_min=-2.0, v_max=20.0),
+        optimiser=OptimiserConfig(lr=1e-3, target_update_period=200),
+        replay=ReplayConfig(buffer_size=50_000, batch_size=64, n_step=3, gamma=0.95),
+        exploration=ExplorationConfig(decay_steps=100_000, theta_final=0.02, off_step=150_000),
+        schedule=ScheduleConfig(num_envs=16, env_steps_per_update=8, learning_starts=2_000, total_env_steps=200_000,
+                                iterations_per_chunk=250, eval_every_env_steps=None, eval_episodes=8),
+    ),
+}
+
+
+def get_config(name: str, **parts: dict[str, Any]) -> TrainConfig:
+    """The preset `name`, named `name`, with some fields of some parts replaced (`_with`).
+
+    Unknown presets, parts or fields raise ValueError.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown config {name!r}; choose one of: {', '.join(sorted(PRESETS))}")
+    unknown = sorted(set(parts) - set(PARTS))
+    if unknown:
+        raise ValueError(f"unknown TrainConfig part(s): {', '.join(unknown)}; parts are {', '.join(PARTS)}")
+    config = PRESETS[name]
+    try:
+        config = _with(config, **parts)
+    except TypeError as error:  # an unknown field name of a part
+        raise ValueError(f"unknown TrainConfig field: {error}") from None
+    return dataclasses.replace(config, name=name)

@@ -1,0 +1,95 @@
+"""Reports of an evaluation: the Table-1 text, per-step curves (CSV), plots and metrics.json.
+
+    write_report([results_a, results_b], out, config={...})    # what `python -m experiments.evaluate` writes
+    print(table([results_a, results_b]))
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+from typing import Any, Sequence
+
+from agents.evaluation import EARLY_STEP, Results
+
+
+def table(results: Sequence[Results]) -> str:
+    """Table 1 as text: litter found after 50 steps and at the end (mean, std, min, max, % of total)."""
+    header = (
+        f"{'agent':<24} | {'after 50 steps':^34} | {'at the end':^40} | {'FP':>4}\n"
+        f"{'':<24} | {'mean':>6} {'std':>6} {'min':>4} {'max':>4} {'%':>5}     "
+        f"| {'step':>5} {'mean':>6} {'std':>6} {'min':>4} {'max':>4} {'%':>5}     | {'end':>4}"
+    )
+    lines = [header, "-" * len(header.splitlines()[1])]
+    for r in results:
+        a, e = r.row(EARLY_STEP), r.row(r.steps)
+        lines.append(
+            f"{r.name:<24} | {a['mean']:6.1f} {a['std']:6.1f} {a['min']:4d} {a['max']:4d} {a['percent']:4.0f}%     "
+            f"| {e['step']:5d} {e['mean']:6.1f} {e['std']:6.1f} {e['min']:4d} {e['max']:4d} {e['percent']:4.0f}%     "
+            f"| {e['false_positives']:4.2f}"
+        )
+    return "\n".join(lines)
+
+
+def safe_name(name: str) -> str:
+    """A file-name-safe version of an agent label."""
+    return re.sub(r"[^A-Za-z0-9_.+-]+", "_", name).strip("_") or "agent"
+
+
+def write_curves_csv(results: Results, path: Path) -> None:
+    """One row per step: mean/std/min/max of litter found, mean FP, entropy, discovered, then every episode."""
+    found = results.litter_found
+    columns = ["step", "litter_mean", "litter_std", "litter_min", "litter_max",
+               "false_positives_mean", "entropy_mean", "discovered_mean"]
+    columns += [f"litter_ep{i}" for i in range(results.episodes)]
+    rows = [",".join(columns)]
+    for t in range(results.steps + 1):
+        stats = [t, found[:, t].mean(), found[:, t].std(), found[:, t].min(), found[:, t].max(),
+                 results.false_positives[:, t].mean(), results.entropy[:, t].mean(), results.discovered[:, t].mean()]
+        cells = [str(t)] + [f"{v:.4f}" for v in stats[1:]] + [str(int(v)) for v in found[:, t]]
+        rows.append(",".join(cells))
+    path.write_text("\n".join(rows) + "\n")
+
+
+def write_report(
+    results: Sequence[Results],
+    out: Path,
+    config: dict[str, Any],
+    episode: int = 0,
+    gif: dict[str, tuple] | None = None,
+) -> dict[str, Any]:
+    """metrics.json, curves_<agent>.csv and the PNGs (and GIFs) of an evaluation in `out`."""
+    from agents import plots
+
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = {"config": config, "agents": {}}
+    for r in results:
+        stem = safe_name(r.name)
+        write_curves_csv(r, out / f"curves_{stem}.csv")
+        ep = min(episode, r.episodes - 1)
+        plots.plot_trajectory_snapshots(
+            r.heights[ep], r.litter[ep], r.beliefs[ep], r.snapshot_steps, r.positions[ep],
+            out / f"trajectory_{stem}.png", title=f"{r.name}, episode {ep} (map {int(r.map_ids[ep])})",
+        )
+        plots.plot_voxels(
+            r.heights[ep], r.litter[ep], r.beliefs[ep, -1], out / f"voxels_{stem}.png",
+            title=f"{r.name}, episode {ep}, after {int(r.snapshot_steps[-1])} steps",
+        )
+        metrics["agents"][r.name] = {
+            **r.summary(),
+            "litter_found_end": r.litter_found[:, -1].tolist(),
+            "litter_found_after_50": r.litter_found[:, min(EARLY_STEP, r.steps)].tolist(),
+            "map_ids": r.map_ids.tolist(),
+            "map_source_ids": r.map_source_ids.tolist(),
+            "curve_mean": r.litter_found.mean(axis=0).round(3).tolist(),
+        }
+    for name, (heights, litter, beliefs, positions) in (gif or {}).items():
+        plots.animate_episode(heights, litter, beliefs, positions, out / f"episode_{safe_name(name)}.gif", title=name)
+    curves = {r.name: r.litter_found for r in results}
+    plots.plot_litter_panels(curves, out / "litter_vs_steps.png", total=results[0].total_litter)
+    if len(results) > 1:
+        plots.plot_litter_overlay(curves, out / "litter_vs_steps_compare.png", total=results[0].total_litter)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    (out / "table.txt").write_text(table(results) + "\n")
+    return metrics

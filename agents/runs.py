@@ -1,0 +1,241 @@
+"""Training runs on disk: the resumable training loop, run directories, trained policies.
+
+    record = train(config, Path("runs/cpu"), resuming=False, minutes=60)
+    policy, eval_params = policy_from_run("runs/cpu")      # for agents.evaluation.evaluate
+
+A run directory holds:
+  config.json            the resolved TrainConfig (the run's identity; resuming reads it)
+  metrics.jsonl          one line per chunk: env_steps, updates, steps/s, training-episode stats
+  eval.jsonl             one line per validation: Table-1 rows after 50 steps and at the end
+  training_curve.png     training-episode metric, loss and validation litter vs env steps
+  checkpoints/ckpt-*/    the whole TrainState (params, target, Adam, replay, env states, key)
+  policy/ckpt-*/         the online network only, for `policy_from_run`
+
+Resuming restores the state of the last checkpoint and truncates the metric
+files to what they were at that checkpoint, so the resumed run continues
+exactly as an uninterrupted one. Training maps (mapping env): the training
+split of the shipped real maps; validation: the 40 held-out maps with the
+protocol of `agents.evaluation` (centre start, collisions forbidden,
+oscillation breaker). The coverage gridworld trains without validation.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from agents.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from agents.config import NetworkConfig, TrainConfig
+from agents.envs import make_env
+from agents.learner import make_train, summarize_chunk
+from agents.networks import QNetwork, make_network, observation_transform
+
+CONFIG_FILE = "config.json"
+POLICY_DIR = "policy"  # online-network variables of the latest checkpoint (small)
+CHECKPOINT_DIR = "checkpoints"
+METRICS_FILE = "metrics.jsonl"
+EVAL_FILE = "eval.jsonl"
+PLOT_FILE = "training_curve.png"
+
+Variables = dict[str, Any]
+
+
+class GreedyQ:
+    """apply_fn(variables, obs (M, *obs_shape)) -> q (M, A) with the noise off (mean weights).
+
+    One object per network, reused, so `agents.policies.q_policy` jits once.
+    """
+
+    def __init__(self, network: QNetwork, config: NetworkConfig) -> None:
+        self.network = network
+        self.to_input = observation_transform(config)
+
+    def __call__(self, variables: Variables, obs: jax.Array) -> jax.Array:
+        return self.network.apply(variables, self.to_input(obs), noise_key=None).q_values
+
+
+def training_maps(config: TrainConfig):
+    """(train bank, validation bank) of the mapping env (the shipped split); (None, None) for the gridworld."""
+    if config.env.kind != "mapping":
+        return None, None
+    from mapping_jax.maps import shipped_split
+
+    return shipped_split(config.env.params())
+
+
+def load_config(run_dir: Path) -> TrainConfig:
+    path = Path(run_dir) / CONFIG_FILE
+    if not path.exists():
+        raise FileNotFoundError(f"{run_dir} is not a training run: no {CONFIG_FILE}")
+    try:
+        return TrainConfig.from_json(path.read_text())
+    except ValueError as error:
+        raise ValueError(f"{path}: {error}") from None
+
+
+def load_run(run_dir) -> tuple[TrainConfig, QNetwork, Variables]:
+    """(config, network, online variables) of the latest policy saved in a run directory."""
+    run_dir = Path(run_dir)
+    config = load_config(run_dir)
+    env = make_env(config.env, maps=_shape_only_maps(config))
+    network = make_network(config.network, env.num_actions)
+    path = latest_checkpoint(run_dir / POLICY_DIR)
+    if path is None:
+        raise FileNotFoundError(f"{run_dir} has no saved policy yet (no complete {POLICY_DIR}/ checkpoint)")
+    obs = jnp.zeros((1,) + tuple(env.obs_shape), jnp.float32)
+    to_input = observation_transform(config.network)
+    template = dict(jax.eval_shape(lambda k, o: network.init(k, to_input(o)), jax.random.PRNGKey(0), obs))
+    variables, _ = load_checkpoint(path, template)
+    return config, network, jax.tree.map(jnp.asarray, variables)
+
+
+def _shape_only_maps(config: TrainConfig):
+    """A one-map bank of the run's grid (the network's shapes do not depend on the maps)."""
+    if config.env.kind != "mapping":
+        return None
+    from mapping_jax.maps import MapBank
+
+    x, y, _ = config.env.params().grid_shape
+    return MapBank(jnp.full((1, x, y), config.env.params().height_range[0], jnp.int32), augment=False)
+
+
+def policy_from_run(run_dir, name: str | None = None):
+    """(Policy, EnvParams): the greedy (noise-off) Q-policy of a mapping run, for `agents.evaluation`.
+
+    The Policy masks illegal actions (collision-free evaluation); the
+    oscillation breaker is added by `experiments.evaluate.load_agent`.
+    EnvParams is the run's *evaluation* env (centre start, collisions forbidden).
+    """
+    from agents.policies import q_policy
+
+    config, network, variables = load_run(run_dir)
+    if config.env.kind != "mapping":
+        raise ValueError(f"{run_dir} trained on the {config.env.kind} env; only mapping runs are evaluated here")
+    policy = q_policy(GreedyQ(network, config.network), variables, name=name or Path(run_dir).name)
+    return policy, config.env.eval_params()
+
+
+# ---------------------------------------------------------------------------
+# The training loop
+# ---------------------------------------------------------------------------
+
+
+def _truncate_lines(path: Path, n_lines: int) -> None:
+    if path.exists():
+        path.write_text("".join(path.read_text().splitlines(keepends=True)[:n_lines]))
+
+
+def _count_lines(path: Path) -> int:
+    return len(path.read_text().splitlines()) if path.exists() else 0
+
+
+def _append_json(path: Path, record: dict[str, Any]) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(record) + "\n")
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
+
+
+def plot_run(run_dir: Path, episode_metric: str) -> None:
+    from agents.plots import plot_training_curve
+
+    plot_training_curve(_read_jsonl(run_dir / METRICS_FILE), _read_jsonl(run_dir / EVAL_FILE),
+                        run_dir / PLOT_FILE, episode_metric)
+
+
+def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None = None,
+          progress: bool = True, evaluate: bool = True) -> dict[str, Any]:
+    """Run (or continue) training into `out`; returns the last chunk's metrics record."""
+    from tqdm.auto import tqdm
+
+    from agents.evaluation import validate
+
+    schedule = config.schedule
+    out.mkdir(parents=True, exist_ok=True)
+    (out / CONFIG_FILE).write_text(config.to_json())
+    train_maps, val_maps = training_maps(config)
+    fns = make_train(config, make_env(config.env, train_maps))
+    apply_fn = GreedyQ(fns.network, config.network)
+    evaluate = evaluate and val_maps is not None
+    episode_metric = fns.env.episode_metrics[0]
+
+    state = fns.init(jax.random.PRNGKey(config.seed))
+    if resuming:
+        path = latest_checkpoint(out / CHECKPOINT_DIR)
+        host_state, meta = load_checkpoint(path, state)
+        state = jax.device_put(host_state)
+        _truncate_lines(out / METRICS_FILE, meta["metrics_lines"])
+        _truncate_lines(out / EVAL_FILE, meta["eval_lines"])
+        print(f"resumed from {path} at env step {meta['env_steps']}", flush=True)
+    else:
+        for name in (METRICS_FILE, EVAL_FILE):
+            (out / name).unlink(missing_ok=True)
+
+    def checkpoint(state) -> None:
+        iteration = int(jax.device_get(state.iteration))
+        meta = dict(iteration=iteration, env_steps=int(jax.device_get(state.env_steps)),
+                    metrics_lines=_count_lines(out / METRICS_FILE), eval_lines=_count_lines(out / EVAL_FILE))
+        save_checkpoint(out / CHECKPOINT_DIR, state, meta, tag=iteration, keep=schedule.keep_checkpoints)
+        save_checkpoint(out / POLICY_DIR, state.variables, meta, tag=iteration, keep=1)
+        plot_run(out, episode_metric)
+
+    def validation(env_steps: int) -> dict[str, Any]:
+        t_eval = time.time()
+        result = validate(config, apply_fn, state.variables, val_maps)
+        return dict(env_steps=env_steps, seconds=time.time() - t_eval, **result)
+
+    env_steps = int(jax.device_get(state.env_steps))
+    chunks_done = env_steps // schedule.env_steps_per_chunk
+    deadline = None if minutes is None else time.time() + 60.0 * minutes
+    record: dict[str, Any] = {}
+    bar = tqdm(total=schedule.num_chunks * schedule.env_steps_per_chunk, initial=env_steps, unit="step",
+               disable=not progress, dynamic_ncols=True, desc=config.name)
+    last_saved = chunks_done
+    every = schedule.eval_every_env_steps
+    try:
+        while chunks_done < schedule.num_chunks:
+            if deadline is not None and time.time() > deadline:
+                print(f"time budget of {minutes} min reached", flush=True)
+                break
+            t0 = time.time()
+            state, metrics = fns.chunk(state)
+            summary = summarize_chunk(metrics, fns.env.episode_metrics)
+            elapsed = time.time() - t0
+            chunks_done += 1
+            env_steps = chunks_done * schedule.env_steps_per_chunk
+            record = dict(env_steps=env_steps, updates=int(jax.device_get(state.updates)), chunk_seconds=elapsed,
+                          env_steps_per_s=schedule.env_steps_per_chunk / elapsed,
+                          updates_per_s=summary["updates_in_chunk"] / elapsed, **summary)
+            _append_json(out / METRICS_FILE, record)
+            bar.update(schedule.env_steps_per_chunk)
+            bar.set_postfix(sps=f"{record['env_steps_per_s']:.0f}", ups=f"{record['updates_per_s']:.1f}",
+                            **{episode_metric: f"{summary[episode_metric]:.2f}"}, eps=f"{summary['epsilon']:.2f}",
+                            loss=f"{summary['loss']:.3f}")
+            previous = env_steps - schedule.env_steps_per_chunk
+            if evaluate and every is not None and env_steps // every > previous // every:
+                result = validation(env_steps)
+                _append_json(out / EVAL_FILE, result)
+                bar.write(f"[eval @ {env_steps}] litter after 50: {result['after_50']['mean']:.1f}, "
+                          f"at end: {result['end']['mean']:.1f} ({result['end']['percent']:.0f}%)")
+            if schedule.checkpoint_every_chunks and chunks_done % schedule.checkpoint_every_chunks == 0:
+                checkpoint(state)
+                last_saved = chunks_done
+    except KeyboardInterrupt:
+        print("interrupted: the state of the last completed chunk is saved", flush=True)
+    finally:
+        bar.close()
+    if chunks_done != last_saved or not latest_checkpoint(out / CHECKPOINT_DIR):
+        checkpoint(state)
+    if chunks_done >= schedule.num_chunks and evaluate:
+        final = validation(env_steps)
+        (out / "final_eval.json").write_text(json.dumps(final, indent=1))
+        print(f"final validation: after 50 steps {final['after_50']['mean']:.1f}, "
+              f"at end {final['end']['mean']:.1f} litter", flush=True)
+    return record

@@ -1,0 +1,240 @@
+"""The learner (agents.learner) on small envs: exploration, training, resume, seeds, DDDQN, the gridworld.
+
+Most tests train on a 5 x 5 coverage gridworld (a genuinely small env: fast
+to compile and run); one runs the mapping env through the learner to check
+the Figure-9 storage and the compact-state round trip there.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from agents import exploration
+from agents.checkpoint import load_checkpoint, save_checkpoint
+from agents.config import ExplorationConfig
+from agents.overrides import apply_overrides
+from agents.envs import coverage_env, make_env, rollout_returns
+from agents.learner import make_train, summarize_chunk
+from agents.policies import greedy_legal
+from agents.replay import sum_tree_set
+from agents.presets import get_config
+from mapping_jax import gridworld as gw
+
+SMALL = gw.parse_layout("\n".join([".....", ".#...", ".....", "...#.", "....."]))[None]  # (1, 5, 5)
+
+
+def small_config(*sets: str):
+    """The coverage preset shrunk to seconds: 4 envs, 20-iteration chunks, 30-step episodes."""
+    base = ["num_envs=4", "env_steps_per_update=4", "iterations_per_chunk=20", "learning_starts=32",
+            "buffer_size=800", "batch_size=16", "max_steps=30", "target_update_period=20",
+            "decay_steps=400", "off_step=600", "total_env_steps=800", "lr=1e-3"]
+    return apply_overrides(get_config("coverage"), base + list(sets))
+
+
+def small_fns(*sets: str):
+    config = small_config(*sets)
+    return config, make_train(config, coverage_env(config.env, SMALL))
+
+
+@pytest.fixture(scope="module")
+def trained():
+    """Rainbow on the small gridworld: (config, fns), compiled once for the tests below."""
+    return small_fns()
+
+
+# ---------------------------------------------------------------------------
+# Exploration (eq. 30)
+# ---------------------------------------------------------------------------
+
+
+def test_entropy_exploration_schedule():
+    config = ExplorationConfig(decay_steps=1000, theta_final=0.1, off_step=3000)
+    h0 = 32 * 32 * math.log(2.0)
+    eps = lambda t, h: float(exploration.epsilon(config, h0, jnp.int32(t), jnp.float32(h)))
+    # eps = 1 on a fresh map at t = 0, theta / H on a partly explored one.
+    assert eps(0, h0) == pytest.approx(1.0, rel=1e-6)
+    assert eps(0, 2 * h0) == pytest.approx(0.5, rel=1e-6)
+    assert eps(0, 0.5 * h0) == 1.0  # clipped
+    # theta decays exponentially: x0.1 after 1000 steps, x0.01 after 2000.
+    assert float(exploration.theta(config, h0, jnp.int32(1000))) == pytest.approx(0.1 * h0, rel=1e-5)
+    assert float(exploration.theta(config, h0, jnp.int32(2000))) == pytest.approx(0.01 * h0, rel=1e-5)
+    assert eps(1000, h0) == pytest.approx(0.1, rel=1e-5)
+    # Less entropy left -> more exploration at the same time.
+    many = exploration.epsilon(config, h0, jnp.int32(1500), jnp.array([h0, 0.5 * h0, 0.1 * h0], jnp.float32))
+    assert np.all(np.diff(np.asarray(many)) > 0)
+    # Off from off_step on; None = never.
+    assert eps(2999, 0.01 * h0) > 0 and eps(3000, 0.01 * h0) == 0.0
+    never = ExplorationConfig(decay_steps=1000, theta_final=0.1, off_step=None)
+    assert float(exploration.epsilon(never, h0, jnp.int32(5000), jnp.float32(1e-3))) > 0
+    linear = ExplorationConfig(mode="linear", decay_steps=100, eps_start=1.0, eps_final=0.2)
+    assert float(exploration.epsilon(linear, h0, jnp.int32(50), jnp.float32(h0))) == pytest.approx(0.6)
+
+
+# ---------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------
+
+
+def test_chunk_compiles_once_and_lowers_the_loss(trained):
+    config, fns = trained
+    ts = fns.init(jax.random.PRNGKey(0))
+    losses = []
+    for _ in range(6):
+        ts, metrics = fns.chunk(ts)
+        losses.append(summarize_chunk(metrics, fns.env.episode_metrics)["loss"])
+    assert fns.act_block._cache_size() == 1 and fns.train_block._cache_size() == 1
+    assert int(ts.updates) == 6 * 20 - 7 and np.isfinite(losses[-1])  # 7 iterations of 4 envs fill 32 rows
+    assert losses[-1] < losses[1], losses
+
+
+def test_resume_is_bitwise_exact(trained, tmp_path):
+    _, fns = trained
+    straight = fns.init(jax.random.PRNGKey(3))
+    for _ in range(3):
+        straight, _ = fns.chunk(straight)
+    straight = jax.device_get(straight)
+
+    interrupted, _ = fns.chunk(fns.init(jax.random.PRNGKey(3)))
+    path = save_checkpoint(tmp_path, interrupted, {"iteration": 20}, tag=20)
+    del interrupted
+    restored, meta = load_checkpoint(path, fns.init(jax.random.PRNGKey(99)))  # any state of the right structure
+    assert meta == {"iteration": 20}
+    resumed = jax.device_put(restored)
+    for _ in range(2):
+        resumed, _ = fns.chunk(resumed)
+    flat_a, tree_a = jax.tree_util.tree_flatten(straight)
+    flat_b, tree_b = jax.tree_util.tree_flatten(jax.device_get(resumed))
+    assert tree_a == tree_b
+    for a, b in zip(flat_a, flat_b):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_two_seeds_under_vmap_equal_each_seed_alone(trained):
+    config, fns = trained
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    states = fns.init_seeds(keys)
+    for _ in range(2):
+        states, metrics = fns.chunk_seeds(states)
+    assert metrics["epsilon"].shape == (2, config.schedule.iterations_per_chunk)
+    assert np.asarray(states.updates).tolist() == [33, 33]
+    alone = fns.init(keys[1])
+    for _ in range(2):
+        alone, _ = fns.chunk(alone)
+    leaf = lambda tree: jax.tree.leaves(tree)[0]
+    assert not np.array_equal(np.asarray(leaf(states.variables)[0]), np.asarray(leaf(states.variables)[1]))
+    np.testing.assert_allclose(np.asarray(leaf(states.variables)[1]), np.asarray(leaf(alone.variables)),
+                               rtol=1e-4, atol=1e-5)
+    same = np.asarray(states.replay.rows.action[1]) == np.asarray(alone.replay.rows.action)
+    assert same.mean() > 0.9  # vmapped convolutions may round differently: a rare greedy action can flip
+
+
+def test_dddqn_with_terminal_collisions():
+    """DDDQN (expected Q, no noise), collisions terminal with r = -1, uniform replay, Huber loss."""
+    config, fns = small_fns("algorithm=dddqn", "collision_free=false", "priority=uniform", "huber_delta=1.0",
+                            "theta_final=1.0", "off_step=none")
+    ts = fns.init(jax.random.PRNGKey(0))
+    for _ in range(2):
+        ts, metrics = fns.chunk(ts)
+    summary = summarize_chunk(metrics, fns.env.episode_metrics)
+    assert np.isfinite(summary["loss"]) and summary["updates_in_chunk"] == 20
+    rows = ts.replay.rows
+    terminated = np.asarray(rows.terminated)
+    assert terminated.any() and not np.asarray(rows.collision).any()
+    np.testing.assert_array_equal(np.asarray(rows.reward)[terminated], -1.0)
+    assert "spectral" not in ts.variables
+
+
+def test_rank_scheme_reranks_every_rank_every_updates():
+    config, fns = small_fns("scheme=rank", "rank_every=4", "torso=deep")
+    ts, _ = fns.chunk(fns.chunk(fns.init(jax.random.PRNGKey(0)))[0])
+    assert int(ts.updates) == 33 and fns.train_block._cache_size() == 1 and fns.rerank._cache_size() == 1
+    assert "spectral" in ts.variables  # the deep torso's spectral norm state
+    signal = np.asarray(ts.replay.signal)
+    leaves = np.asarray(ts.replay.priority).reshape(-1)
+    np.testing.assert_array_equal(leaves == 0, signal == -np.inf)  # exactly the unsampleable slots are 0
+    assert np.isfinite(signal).sum() > 10, "trained-on items get a finite signal"
+    values = np.asarray(jnp.arange(1, leaves.size + 1, dtype=jnp.float32) ** -config.replay.alpha)
+    assert np.isin(leaves[leaves > 0], values).all()  # rank values k^-alpha (or rank 1 for new items)
+    assert len(np.unique(leaves[leaves > 0])) > 10, "a re-rank gave distinct ranks"
+
+
+def test_gridworld_coverage_is_learned_within_seconds():
+    """Greedy Q (legal actions only) after ~6k steps covers the small layout better than random moves."""
+    config, fns = small_fns("num_envs=16", "env_steps_per_update=4", "iterations_per_chunk=50", "learning_starts=256",
+                            "buffer_size=8000", "total_env_steps=8000", "decay_steps=3000", "off_step=5000",
+                            "target_update_period=100", "batch_size=32")
+    ts = fns.init(jax.random.PRNGKey(0))
+    for _ in range(config.schedule.num_chunks):
+        ts, metrics = fns.chunk(ts)
+    env = fns.env
+    greedy = lambda key, obs, legal: greedy_legal(fns.greedy_q(ts.variables, obs[None])[0], legal)
+    random = lambda key, obs, legal: jax.random.choice(key, 4, p=legal / legal.sum())
+    steps = 20  # fewer than the 23 free cells: coverage needs a plan
+    learned = float(rollout_returns(env, greedy, jax.random.key(1), 16, steps).mean())
+    baseline = float(rollout_returns(env, random, jax.random.key(1), 16, steps).mean())
+    assert learned > baseline + 3.0, (learned, baseline)  # entropy units: cells newly visited x 0.8
+
+
+# ---------------------------------------------------------------------------
+# The mapping env through the learner
+# ---------------------------------------------------------------------------
+
+
+def test_mapping_env_stores_illegal_then_legal_and_rebuilds_observations():
+    """Figure 9 on the real env: (s, a_illegal, r = -1, terminal) and (s, a_taken, r, s') share the stored s."""
+    from mapping_jax.maps.bank import MapBank
+
+    config = apply_overrides(get_config("tiny"), ["iterations_per_chunk=20", "theta_final=1.0", "off_step=none",
+                                                  "max_steps=6", "buffer_size=400"])
+    params = config.env.params()
+    lo, hi = params.height_range
+    heights = np.random.default_rng(0).integers(lo, hi + 1, (2,) + params.grid_shape[:2])
+    env = make_env(config.env, MapBank(jnp.asarray(heights, jnp.int32)))
+    fns = make_train(config, env)
+    ts = fns.init(jax.random.PRNGKey(0))
+    for _ in range(15):
+        ts, _ = fns.act_block(ts)
+    rows, replay = ts.replay.rows, ts.replay
+    collision = np.asarray(rows.collision[:-config.replay.n_step])
+    assert collision.any(), "random exploration on 4 envs should hit a border within 15 steps"
+    assert not np.asarray(rows.terminated).any(), "collision-free training never terminates"
+    r, b = map(int, np.argwhere(collision)[0])
+    assert float(replay.priority[r, b, 1]) == float(replay.max_priority) > 0
+    slot = (r * config.schedule.num_envs + b) * 2
+    only = lambda kind: replay.replace(tree=sum_tree_set(jnp.zeros_like(replay.tree), jnp.array([slot + kind]), jnp.ones(1)))
+    key = jax.random.PRNGKey(1)
+    illegal, legal = fns.sample(key, only(1), jnp.float32(1.0)), fns.sample(key, only(0), jnp.float32(1.0))
+    np.testing.assert_array_equal(np.asarray(illegal.action), int(rows.illegal_action[r, b]))
+    np.testing.assert_array_equal(np.asarray(illegal.ret), -1.0)
+    np.testing.assert_array_equal(np.asarray(illegal.discount), 0.0)
+    np.testing.assert_array_equal(np.asarray(legal.action), int(rows.action[r, b]))
+    np.testing.assert_array_equal(np.asarray(illegal.obs[0]), np.asarray(legal.obs[0]))
+    assert np.all(np.asarray(legal.discount) > 0) and int(rows.state.map_id[r, b]) in (0, 1)
+
+
+@pytest.mark.slow
+def test_short_run_beats_random_policy():
+    """A few minutes of training on the small mapping preset: the greedy agent finds more litter than random."""
+    from agents.evaluation import evaluate
+    from agents.policies import q_policy, random_policy, with_breaker
+    from agents.runs import GreedyQ
+    from mapping_jax.maps import shipped_split
+
+    config = apply_overrides(get_config("cpu"), [
+        "env.preset=small", "total_env_steps=120000", "buffer_size=60000", "learning_starts=5000",
+        "decay_steps=60000", "off_step=100000", "eval_every_env_steps=none"])
+    train_maps, val_maps = shipped_split(config.env.params())
+    fns = make_train(config, make_env(config.env, train_maps))
+    ts = fns.init(jax.random.PRNGKey(0))
+    for _ in range(config.schedule.num_chunks):
+        ts, _ = fns.chunk(ts)
+    params = config.env.eval_params()
+    agent = evaluate(with_breaker(q_policy(GreedyQ(fns.network, config.network), ts.variables)), params, val_maps,
+                     episodes=20, steps=200, seed=0)
+    rand = evaluate(random_policy(), params, val_maps, episodes=20, steps=200, seed=0)
+    assert agent.row(200)["mean"] > rand.row(200)["mean"]
