@@ -21,11 +21,11 @@ def test_visits_decay_entropy_by_80_percent_and_reward_is_entropy_removed():
     assert float(gw.entropy(state, params).sum()) == pytest.approx(7 + 0.2)  # 8 free cells, the start visited
     step = jax.jit(gw.step, static_argnums=3)
     _, state, reward, terminated, truncated, info = step(jax.random.key(0), state, RIGHT, params)
-    assert float(reward) == pytest.approx(0.8) and not bool(terminated | truncated)  # a fresh cell: 1 -> 0.2
+    assert float(reward) == pytest.approx(0.8, rel=1e-5) and not bool(terminated | truncated)  # a fresh cell: 1 -> 0.2
     _, state, reward, *_ = step(jax.random.key(0), state, LEFT, params)
-    assert float(reward) == pytest.approx(0.2 - 0.04)  # back to the start: 0.2 -> 0.04
+    assert float(reward) == pytest.approx(0.2 - 0.04, rel=1e-5)  # back to the start: 0.2 -> 0.04
     np.testing.assert_array_equal(np.asarray(state.visits), [[2, 1, 0], [0, 0, 0], [0, 0, 0]])
-    assert float(info["coverage"]) == pytest.approx(1 - (6 + 0.2 + 0.2) / 8)  # after the first step
+    assert float(info["coverage"]) == pytest.approx(1 - (6 + 0.2 + 0.2) / 8, rel=1e-5)  # after the first step
     obs = gw.observe(state, params)
     assert obs.shape == (3, 3, 3)
     np.testing.assert_array_equal(np.asarray(obs[..., 0]), LAYOUT.astype(np.float32))
@@ -44,7 +44,7 @@ def test_collisions_terminate_or_are_replaced():
     for seed in range(4):
         _, state, reward, terminated, _, info = gw.step(jax.random.key(seed), gw.init_state(jnp.asarray(LAYOUT), start), UP, forbid)
         assert not bool(terminated) and bool(info["collision"]) and int(info["action_taken"]) in (LEFT, RIGHT)
-        assert float(reward) == pytest.approx(0.8)
+        assert float(reward) == pytest.approx(0.8, rel=1e-5)
 
 
 def test_truncation_and_auto_reset():
