@@ -6,7 +6,7 @@ functions can be differentiated directly w.r.t. the online network's outputs.
 
 `discount` is always the *bootstrap* discount of the (n-step) transition,
 i.e. gamma^k, or 0 if the episode terminated within the k steps (see
-`agents.replay.n_step_return`); truncation by a time limit is not a
+`agents.replay`, n-step targets); truncation by a time limit is not a
 termination and keeps gamma^k.
 """
 

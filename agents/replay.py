@@ -89,7 +89,6 @@ def importance_weights(probabilities: Array, size: Array, beta: Array | float) -
     return weights / jnp.max(weights)
 
 
-
 def sum_tree_set(tree: Array, slots: Array, leaf_values: Array) -> Array:
     """Set leaves `slots` (B,) to `leaf_values` (B,) and refresh their root paths.
 
@@ -165,22 +164,16 @@ def sum_tree_sample(tree: Array, key: Array, batch_size: int) -> tuple[Array, Ar
     return nodes - num_leaves, mass / root
 
 
+def rank_leaf_values(signal: Array, alpha: float) -> Array:
+    """Rank-based priorities for the sum tree: (N,) signal -> (N,) rank^-alpha (eq. 21).
 
-def rank_leaf_values(abs_td: Array, alpha: float) -> Array:
-    """Rank-based priorities for a sum tree: (N,) |delta| -> (N,) rank^-alpha (eq. 21).
-
-    Rank 1 is the largest |delta| (ties: lower slot first, the order of
-    `rank_rerank`); +inf (never trained) ranks on top, -inf marks a slot that
-    is not sampleable and gets 0. For buffers whose sampleable slots are not
-    one contiguous ring (so `rank_sample` does not apply): put these values in
-    a sum tree and sample it with `sum_tree_sample`.
+    Rank 1 is the largest signal (ties: lower slot first); +inf (never
+    trained) ranks on top, -inf marks a slot that is not sampleable and gets 0.
     """
-    order = jnp.argsort(-abs_td).astype(jnp.int32)
-    by_rank = jnp.arange(1, abs_td.shape[0] + 1, dtype=jnp.float32) ** -alpha
-    by_rank = jnp.where(abs_td[order] > -jnp.inf, by_rank, 0.0)
+    order = jnp.argsort(-signal).astype(jnp.int32)
+    by_rank = jnp.arange(1, signal.shape[0] + 1, dtype=jnp.float32) ** -alpha
+    by_rank = jnp.where(signal[order] > -jnp.inf, by_rank, 0.0)
     return jnp.zeros_like(by_rank).at[order].set(by_rank)
-
-
 
 
 # ---------------------------------------------------------------------------
