@@ -81,14 +81,13 @@ def run_curve(path: Path) -> dict:
     cache = path / "study_eval.json"
     if cache.exists():
         return json.loads(cache.read_text())
-    from experiments.evaluate import evaluate, load_agent
-    from experiments.train import training_maps
-    from agents.config import TrainConfig
+    from agents.evaluation import evaluate
+    from agents.policies import with_breaker
+    from agents.runs import load_config, policy_from_run, training_maps
 
-    config = TrainConfig.from_json((path / "config.json").read_text())
-    params = config.eval_env_params()
-    _, validation = training_maps(config)
-    results = evaluate(load_agent(str(path), params), params, validation, episodes=40, seed=0)
+    _, validation = training_maps(load_config(path))
+    policy, params = policy_from_run(path)
+    results = evaluate(with_breaker(policy), params, validation, episodes=40, seed=0)
     metrics = [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()]
     record = dict(
         env_steps=metrics[-1]["env_steps"], updates=metrics[-1]["updates"],
