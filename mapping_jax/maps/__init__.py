@@ -5,14 +5,20 @@ Pipeline (paper, sections 2 and 5): a heat-map image or point cloud becomes a
 quantised to integer heights (`resize`, `quantise`), and a stack of such maps
 forms a `MapBank` whose `sample(key)` draws a map in one of its 8 dihedral
 orientations (`dihedral`). `TerrainGenerator` is a procedural source that
-makes a new map per key inside jit. Any source works with `sample_map(key, source)`.
+makes a new map per key inside jit; `LearnedGenerator` does the same with a
+small GAN trained on the real training maps (weights shipped). `MapMixture`
+draws from several sources by weight; `materialise` turns N generated maps into
+a bank and `concat_banks` joins banks, so `mixed_split(params, n)` is the shared
+split with n generated maps added to train. Any source works with `sample_map(key, source)`.
 
     bank = default_bank(EnvParams.large())          # 110 shipped real maps
     train, val = shipped_split(params)              # the shared split: 67 train, 40 held out
     draw = sample_map(key, train)                   # MapDraw(heights, map_id, augmentation)
     gen = TerrainGenerator.from_params(EnvParams.large())
+    learned = LearnedGenerator.from_params(EnvParams.large())
+    train, val = mixed_split(params, 500)           # 67 real + 500 generated train maps
 
-Command line: `python -m mapping_jax.maps convert ...` and `... preview ...`
+Command line: `python -m mapping_jax.maps convert ...`, `... preview ...` and `... train-generator ...`
 (see `python -m mapping_jax.maps --help`). Shipped data provenance: see
 `mapping_jax.maps.bank`.
 """
@@ -20,16 +26,20 @@ Command line: `python -m mapping_jax.maps convert ...` and `... preview ...`
 from mapping_jax.maps.bank import (
     MapBank,
     MapDraw,
+    MapMixture,
     augmentations,
+    concat_banks,
     default_bank,
     dihedral,
     load_bank,
+    materialise,
     sample_map,
     shipped_maps,
     shipped_split,
     split_bank,
 )
 from mapping_jax.maps.generator import TerrainGenerator
+from mapping_jax.maps.learned import LearnedGenerator, mixed_split
 from mapping_jax.maps.loaders import (
     MapFormatError,
     fill_holes,
@@ -45,9 +55,12 @@ from mapping_jax.maps.transform import prepare_map, quantise, resize
 __all__ = [
     "MapBank",
     "MapDraw",
+    "LearnedGenerator",
     "MapFormatError",
+    "MapMixture",
     "TerrainGenerator",
     "augmentations",
+    "concat_banks",
     "default_bank",
     "dihedral",
     "fill_holes",
@@ -57,6 +70,8 @@ __all__ = [
     "load_image",
     "load_maps",
     "load_xyz",
+    "materialise",
+    "mixed_split",
     "points_to_heights",
     "prepare_map",
     "quantise",

@@ -2,10 +2,13 @@
 
     python -m mapping_jax.maps convert IN --shape X Y Z -o OUT.npz
     python -m mapping_jax.maps preview IN -o OUT.png
+    python -m mapping_jax.maps train-generator --out DIR [--steps N] [--resume]
 
 IN is a map file (.xyz, .npy, .npz, or an image), a folder of them (read in
-sorted name order), `default` (the shipped real maps) or `generated` (maps
-from the procedural `TerrainGenerator`).
+sorted name order), `default` (the shipped real maps), `generated` (maps
+from the procedural `TerrainGenerator`) or `learned` (maps from the shipped
+`LearnedGenerator`); `preview compare` draws held-out real maps, learned and
+procedural maps side by side, one row each.
 
 `convert` writes an .npz with `height` (N, X, Y) (uint8, or uint16 for more
 than 256 levels), `ids` (N,) int32, `names` (N,) str and `levels` (lo, hi);
@@ -25,7 +28,7 @@ import numpy as np
 
 from mapping_jax.types import EnvParams
 
-SPECIAL_INPUTS = ("default", "generated")
+SPECIAL_INPUTS = ("default", "generated", "learned", "compare")
 ENV_DEFAULTS = EnvParams()
 
 
@@ -40,13 +43,17 @@ def _levels(args: argparse.Namespace, n_z: int) -> tuple[int, int]:
     return lo, hi
 
 
-def _generated(shape: tuple[int, int], levels: tuple[int, int], count: int, seed: int) -> np.ndarray:
-    """(count, X, Y) int32 procedural maps from `seed`."""
+def _generated(shape: tuple[int, int], levels: tuple[int, int], count: int, seed: int, kind: str = "generated") -> np.ndarray:
+    """(count, X, Y) int32 maps from `seed`: procedural (kind "generated") or from the learned generator ("learned")."""
     import jax
 
     from mapping_jax.maps.generator import TerrainGenerator
+    from mapping_jax.maps.learned import LearnedGenerator
 
-    generator = TerrainGenerator(shape=shape, levels=levels)
+    if kind == "learned":
+        generator = LearnedGenerator.load(None, shape=shape, levels=levels)
+    else:
+        generator = TerrainGenerator(shape=shape, levels=levels)
     keys = jax.random.split(jax.random.key(seed), count)
     return np.asarray(jax.jit(jax.vmap(generator.sample))(keys).heights)
 
@@ -59,9 +66,11 @@ def convert(args: argparse.Namespace) -> None:
 
     n_x, n_y, n_z = args.shape
     levels = _levels(args, n_z)
-    if args.input == "generated":
-        heights = _generated((n_x, n_y), levels, args.count, args.seed)
-        names = [f"generated[{n}]" for n in range(len(heights))]
+    if args.input == "compare":
+        raise SystemExit("error: 'compare' is for preview only; convert 'default', 'generated' or 'learned'")
+    if args.input in ("generated", "learned"):
+        heights = _generated((n_x, n_y), levels, args.count, args.seed, args.input)
+        names = [f"{args.input}[{n}]" for n in range(len(heights))]
         ids = np.arange(len(heights))
     else:
         if args.input == "default":
@@ -106,9 +115,12 @@ def preview(args: argparse.Namespace) -> None:
     levels = tuple(args.levels) if args.levels is not None else params.height_range
     n_x, n_y, _ = params.grid_shape
 
-    if args.input == "generated":
-        heights = _generated((n_x, n_y), levels, args.count, args.seed)
-        titles = [f"generated {n}" for n in range(len(heights))]
+    if args.input == "compare":
+        compare_sheet(params, levels, args)
+        return
+    if args.input in ("generated", "learned"):
+        heights = _generated((n_x, n_y), levels, args.count, args.seed, args.input)
+        titles = [f"{args.input} {n}" for n in range(len(heights))]
     else:
         from mapping_jax.maps.bank import default_bank, load_bank
 
@@ -158,13 +170,28 @@ def preview(args: argparse.Namespace) -> None:
     print(f"wrote a sheet of {len(heights)} maps to {output}")
 
 
+def compare_sheet(params: EnvParams, levels: tuple[int, int], args: argparse.Namespace) -> None:
+    """Held-out real maps, learned maps and procedural maps, one row each, `args.count` per row."""
+    from mapping_jax.maps.bank import VALIDATION_MAPS, default_bank, split_bank
+    from mapping_jax.maps.figures import comparison_sheet
+
+    n_x, n_y, _ = params.grid_shape
+    real = np.asarray(split_bank(default_bank(params, levels), VALIDATION_MAPS)[1].heights)[: args.count]
+    learned = _generated((n_x, n_y), levels, args.count, args.seed, "learned")
+    procedural = _generated((n_x, n_y), levels, args.count, args.seed, "generated")
+    rows = [("real (held out)", real), ("learned (GAN)", learned), ("procedural", procedural)]
+    comparison_sheet(rows, levels, args.output, title=f"{n_x} x {n_y}, heights {levels[0]}..{levels[1]}", dpi=args.dpi)
+    print(f"wrote a sheet of real, learned and procedural maps to {args.output}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m mapping_jax.maps",
         description="Convert seafloor data into simulator height maps, or preview them.",
     )
     commands = parser.add_subparsers(dest="command", required=True)
-    input_help = "a map file (.xyz, .npy, .npz, image), a folder of them, 'default' (shipped real maps) or 'generated'"
+    input_help = ("a map file (.xyz, .npy, .npz, image), a folder of them, 'default' (shipped real maps), "
+                  "'generated' (procedural), 'learned' (the shipped GAN) or, for preview, 'compare'")
 
     def add_common(sub: argparse.ArgumentParser) -> None:
         sub.add_argument("input", metavar="IN", help=input_help)
@@ -196,7 +223,32 @@ def build_parser() -> argparse.ArgumentParser:
     sheet.add_argument("--dpi", type=int, default=100)
     sheet.add_argument("--no-litter", action="store_true", help="draw heights only")
     sheet.set_defaults(run=preview)
+
+    from mapping_jax.maps.train_generator import GeneratorTrainConfig
+
+    defaults = GeneratorTrainConfig()
+    gan = commands.add_parser("train-generator", help="train the learned generator on the shipped training maps",
+                              description=train_generator.__doc__)
+    gan.add_argument("--out", required=True, metavar="DIR", help="run folder (checkpoints, previews, weights)")
+    gan.add_argument("--steps", type=int, default=defaults.steps, help=f"training steps (default {defaults.steps})")
+    gan.add_argument("--batch", type=int, default=defaults.batch, help=f"batch size (default {defaults.batch})")
+    gan.add_argument("--seed", type=int, default=defaults.seed, help=f"seed (default {defaults.seed})")
+    gan.add_argument("--tiny", action="store_true", help="a tiny network (smoke tests, not for use)")
+    gan.add_argument("--checkpoint-every", type=int, default=250, help="steps between checkpoints (default 250)")
+    gan.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    gan.add_argument("--no-progress", action="store_true", help="no progress bar")
+    gan.set_defaults(run=train_generator, count=1)
     return parser
+
+
+def train_generator(args: argparse.Namespace) -> None:
+    """Train the GAN of `mapping_jax.maps.learned` on the 67 real training maps (never the 40 held out)."""
+    from mapping_jax.maps.train_generator import FINAL_WEIGHTS, GeneratorTrainConfig, train
+
+    tiny = dict(latent=8, g_widths=(8, 8, 4, 4), d_widths=(4, 4, 8, 8), crops=0) if args.tiny else {}
+    config = GeneratorTrainConfig(steps=args.steps, batch=args.batch, seed=args.seed, **tiny)
+    train(config, args.out, resume=args.resume, checkpoint_every=args.checkpoint_every, progress=not args.no_progress)
+    print(f"wrote {Path(args.out) / FINAL_WEIGHTS}; copy it to mapping_jax/maps/data/ to ship it")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -279,3 +279,69 @@ def shipped_split(params, n_val: int = VALIDATION_MAPS) -> tuple[MapBank, MapBan
     """
     train, validation = split_bank(default_bank(params, drop_duplicates=True, augment=True), n_val=n_val)
     return train, dataclasses.replace(validation, augment=False)
+
+
+# ---------------------------------------------------------------------------
+# Mixing sources, and materialising generated maps into a bank
+# ---------------------------------------------------------------------------
+
+
+@struct.dataclass
+class MapMixture:
+    """A map source that draws from one of several sources, chosen per key with given weights.
+
+    sources: a tuple of map sources with the same map shape (e.g. a `MapBank`
+      of real maps and a `LearnedGenerator`); weights: (S,) non-negative floats,
+      normalised here. The draw keeps the chosen source's `map_id` and
+      `augmentation` (so -1 for generated maps): a learner that rebuilds states
+      from `get(map_id, aug)` needs a bank instead (`materialise` + `concat_banks`).
+    """
+
+    sources: tuple
+    weights: chex.Array
+
+    @classmethod
+    def of(cls, sources, weights) -> "MapMixture":
+        """Check and normalise: one weight per source, all >= 0, their sum > 0."""
+        sources = tuple(sources)
+        weights = np.asarray(weights, np.float64).reshape(-1)
+        if len(sources) == 0 or weights.shape != (len(sources),):
+            raise ValueError(f"MapMixture needs one weight per source, got {weights.size} weights for {len(sources)} sources")
+        if not np.all(np.isfinite(weights)) or weights.min() < 0 or weights.sum() <= 0:
+            raise ValueError(f"MapMixture weights must be finite, >= 0 and not all 0, got {weights.tolist()}")
+        return cls(sources=sources, weights=jnp.asarray(weights / weights.sum(), jnp.float32))
+
+    def sample(self, key: chex.PRNGKey) -> MapDraw:
+        """Pick a source with probability `weights`, then `source.sample` with an independent key."""
+        key_pick, key_map = jax.random.split(key)
+        pick = jax.random.choice(key_pick, len(self.sources), p=self.weights)
+        branches = [lambda k, s=s: s.sample(k) for s in self.sources]
+        return jax.lax.switch(pick, branches, key_map)
+
+
+def materialise(source, n: int, key: chex.PRNGKey, batch: int = 256) -> MapBank:
+    """A bank of `n` maps drawn from `source` (deterministic from `key`, augment on).
+
+    Map i is `source.sample(jax.random.split(key, n)[i])`; drawn `batch` at a
+    time with a jitted vmap. ids are -1 - i (negative: not a shipped file number).
+    """
+    if n < 1:
+        raise ValueError(f"materialise needs n >= 1 maps, got {n}")
+    keys = jax.random.split(key, n)
+    draw = jax.jit(jax.vmap(lambda k: source.sample(k).heights))
+    heights = np.concatenate([np.asarray(draw(keys[i : i + batch])) for i in range(0, n, batch)])
+    return MapBank(heights=jnp.asarray(heights, jnp.int32), ids=-1 - jnp.arange(n, dtype=jnp.int32), augment=True)
+
+
+def concat_banks(*banks: MapBank) -> MapBank:
+    """One bank holding the maps of `banks` in order (same map shape; ids kept, augment of the first)."""
+    if not banks:
+        raise ValueError("concat_banks needs at least one bank")
+    shapes = {bank.map_shape for bank in banks}
+    if len(shapes) > 1:
+        raise ValueError(f"concat_banks: the banks' map shapes differ: {sorted(shapes)}")
+    return MapBank(
+        heights=jnp.concatenate([jnp.asarray(b.heights, jnp.int32) for b in banks]),
+        ids=jnp.concatenate([jnp.asarray(b.ids, jnp.int32) for b in banks]),
+        augment=banks[0].augment,
+    )
