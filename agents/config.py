@@ -49,6 +49,7 @@ class TrainConfig:
     max_steps: int = 0  # episode length; 0 = the preset's (400 large, 800 small)
     collision_free: bool = True  # forbid illegal actions, store them as terminal r=-1 (Figure 9)
     train_start: Literal["random", "centre"] = "random"
+    generated_maps: int = 0  # maps of the learned generator added to the real training maps (mapping_jax.maps.mixed_split)
 
     # ---- network -----------------------------------------------------------
     algorithm: Algorithm = "rainbow"  # rainbow: C51 + noisy; dddqn: expected Q, epsilon-greedy
@@ -115,6 +116,7 @@ class TrainConfig:
         need(self.reward_l > 0, f"reward_l must be > 0, got {self.reward_l}")
         need(self.reward_h > 0, f"reward_h must be > 0 (inf = no entropy reward), got {self.reward_h}")
         need(self.max_steps >= 0, f"max_steps must be >= 0 (0 = preset), got {self.max_steps}")
+        need(self.generated_maps >= 0, f"generated_maps must be >= 0, got {self.generated_maps}")
         need(self.train_start in ("random", "centre"), f"train_start must be random or centre, got {self.train_start!r}")
         need(self.algorithm in ("rainbow", "dddqn"), f"algorithm must be 'rainbow' or 'dddqn', got {self.algorithm!r}")
         need(self.torso in ("deep", "shallow"), f"torso must be 'deep' or 'shallow', got {self.torso!r}")

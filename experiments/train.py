@@ -19,7 +19,8 @@ invocation: the run stops at a chunk boundary, checkpoints and exits (a
 later --resume continues; a larger --steps extends total_env_steps).
 
 Training maps: the training split of the shipped real maps (67 maps x 8
-dihedral orientations); validation: the 40 held-out maps, with the protocol
+dihedral orientations; `--set generated_maps=N` adds N maps of the learned
+generator, `mapping_jax.maps.mixed_split`); validation: the 40 held-out maps, with the protocol
 of `experiments.evaluate` (centre start, collisions forbidden, oscillation
 breaker).
 """
@@ -56,10 +57,11 @@ PLOT_FILE = "training_curve.png"
 
 
 def training_maps(config: TrainConfig):
-    """(train bank, validation bank) for the config's env: the shipped split of experiments.evaluate."""
-    from mapping_jax.maps import shipped_split
+    """(train bank, validation bank) for the config's env: the shipped split of experiments.evaluate,
+    plus `config.generated_maps` maps of the learned generator in the train bank."""
+    from mapping_jax.maps import mixed_split
 
-    return shipped_split(config.env_params())
+    return mixed_split(config.env_params(), config.generated_maps)
 
 
 def _truncate_lines(path: Path, n_lines: int) -> None:
