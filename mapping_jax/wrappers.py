@@ -29,12 +29,27 @@ the chain (the very first one starts it from `self.np_random`). Equivalent code:
 
 The vector env runs environment i as the single env seeded with seed + i (the
 gymnasium convention), every env with its own key chain, vmapped and jitted.
-Auto-reset mode SAME_STEP: when an episode ends, the returned observation is
-already the first one of the next episode (reset with the next key of that
-env's chain, exactly as a single env's `reset()` would); the last observation
-of the finished episode is in info["final_obs"] (a batched array, valid where
-info["_final_obs"] is True). The other info entries are the env's step infos
-(for finished envs: those of the episode's last step), each with its "_key" mask.
+`autoreset_mode` (keyword option of the vector env) is one of:
+
+* NEXT_STEP (the default, what gymnasium's vector wrappers such as
+  `RecordEpisodeStatistics` and `NormalizeObservation` expect): the step that
+  ends an episode returns its last observation; the next `step` call resets
+  that env (its action is ignored) and returns the new episode's first
+  observation with reward 0 and terminated = truncated = False. The reset
+  uses the next key of that env's chain, exactly as a single env's `reset()`
+  after the episode would. The env's step infos are masked out ("_key" False)
+  for the envs reset in that call.
+* SAME_STEP: when an episode ends, the returned observation is already the
+  first one of the next episode (reset with the next key of that env's
+  chain); the last observation of the finished episode is in info["final_obs"]
+  (a batched array, valid where info["_final_obs"] is True). The other info
+  entries are the env's step infos (for finished envs: those of the
+  episode's last step), each with its "_key" mask.
+
+Both modes cost the same (every call computes the step and a reset and keeps
+one). `gymnasium.make_vec(..., vectorization_mode="async")` runs single envs
+in subprocesses; JAX is multithreaded, so start them with
+`vector_kwargs={"context": "spawn"}` (the default fork can deadlock).
 """
 
 from __future__ import annotations
@@ -146,9 +161,9 @@ class UnderwaterMappingEnv(gymnasium.Env):
 
 
 class UnderwaterMappingVectorEnv(VectorEnv):
-    """`num_envs` envs in one vmapped, jitted step, auto-reset SAME_STEP (module docstring)."""
+    """`num_envs` envs in one vmapped, jitted step; auto-reset NEXT_STEP or SAME_STEP (module docstring)."""
 
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
     def __init__(
         self,
@@ -156,8 +171,16 @@ class UnderwaterMappingVectorEnv(VectorEnv):
         preset: str = "large",
         params: EnvParams | None = None,
         maps: Any = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         **overrides: Any,
     ) -> None:
+        try:
+            mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            mode = None
+        if mode not in (AutoresetMode.NEXT_STEP, AutoresetMode.SAME_STEP):
+            raise ValueError(f"autoreset_mode must be NEXT_STEP or SAME_STEP, got {autoreset_mode!r}")
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         self.params = make_params(preset, params, **overrides)
         self.maps = _default_maps(self.params) if maps is None else maps
         self.num_envs = int(num_envs)
@@ -166,25 +189,34 @@ class UnderwaterMappingVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = None
         params_, maps_ = self.params, self.maps
+        same_step = mode == AutoresetMode.SAME_STEP
 
         def reset_one(key):
             key, sub = jax.random.split(key)
             obs, state = functional.reset(sub, params_, maps_)
             return key, obs, state
 
-        def step_one(key, state, action):
+        def step_one(key, state, action, needs_reset):
+            """needs_reset: () bool, this env's episode ended at the previous call (NEXT_STEP only)."""
             key, sub = jax.random.split(key)
-            obs, state, reward, terminated, truncated, info = functional.step(sub, state, action, params_)
-            done = terminated | truncated
-            key_after_reset, reset_obs, reset_state = reset_one(key)
-            key = jnp.where(done, key_after_reset, key)
-            next_state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, state)
+            obs, stepped, reward, terminated, truncated, info = functional.step(sub, state, action, params_)
+            if same_step:
+                done = terminated | truncated
+                key_after_reset, reset_obs, reset_state = reset_one(key)
+                key = jnp.where(done, key_after_reset, key)
+            else:  # the key `sub` resets instead of stepping, as a single env's reset() would use it
+                done = needs_reset
+                reset_obs, reset_state = functional.reset(sub, params_, maps_)
+                reward = jnp.where(done, 0.0, reward)
+                terminated, truncated = terminated & ~done, truncated & ~done
+            next_state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, stepped)
             next_obs = jnp.where(done, reset_obs, obs)
             return key, next_obs, next_state, reward, terminated, truncated, info, obs
 
         self._reset_fn = jax.jit(jax.vmap(reset_one))
         self._step_fn = jax.jit(jax.vmap(step_one))
         self._keys: jax.Array | None = None
+        self._needs_reset = np.zeros(self.num_envs, bool)
         self.state = None
 
     def reset(self, *, seed: int | list[int] | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -202,6 +234,7 @@ class UnderwaterMappingVectorEnv(VectorEnv):
         if seeds is not None:
             self._keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
         self._keys, obs, self.state = self._reset_fn(self._keys)
+        self._needs_reset = np.zeros(self.num_envs, bool)
         info = {"map_id": np.asarray(self.state.map_id), "_map_id": np.ones(self.num_envs, bool)}
         return np.asarray(obs), info
 
@@ -210,14 +243,19 @@ class UnderwaterMappingVectorEnv(VectorEnv):
             raise RuntimeError("call reset() before step()")
         actions = jnp.asarray(np.asarray(actions).reshape(self.num_envs), jnp.int32)
         self._keys, obs, self.state, reward, terminated, truncated, step_info, final_obs = self._step_fn(
-            self._keys, self.state, actions
+            self._keys, self.state, actions, jnp.asarray(self._needs_reset)
         )
         terminated, truncated = np.asarray(terminated), np.asarray(truncated)
-        every = np.ones(self.num_envs, bool)
         info: dict[str, Any] = {}
-        for k in INFO_KEYS:
-            info[k], info[f"_{k}"] = np.asarray(step_info[k]), every
-        info["final_obs"], info["_final_obs"] = np.asarray(final_obs), terminated | truncated
+        if self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP:
+            for k in INFO_KEYS:
+                info[k], info[f"_{k}"] = np.asarray(step_info[k]), np.ones(self.num_envs, bool)
+            info["final_obs"], info["_final_obs"] = np.asarray(final_obs), terminated | truncated
+        else:
+            stepped = ~self._needs_reset
+            for k in INFO_KEYS:
+                info[k], info[f"_{k}"] = np.asarray(step_info[k]), stepped
+            self._needs_reset = terminated | truncated
         return np.asarray(obs), np.asarray(reward, np.float64), terminated, truncated, info
 
 

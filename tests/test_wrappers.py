@@ -74,7 +74,7 @@ def test_rollout_matches_functional_api(maps):
 def test_vector_env_equals_single_envs_with_same_step_autoreset(maps):
     num_envs, seed = 3, 5
     envs = gymnasium.make_vec(wrappers.ENV_ID, num_envs=num_envs, vectorization_mode="vector_entry_point",
-                              maps=maps, **OPTIONS)
+                              autoreset_mode=AutoresetMode.SAME_STEP, maps=maps, **OPTIONS)
     assert envs.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
     assert envs.single_observation_space.shape == (12, 12, 5)
     singles = [wrappers.UnderwaterMappingEnv(maps=maps, **OPTIONS) for _ in range(num_envs)]
@@ -98,3 +98,75 @@ def test_vector_env_equals_single_envs_with_same_step_autoreset(maps):
             np.testing.assert_array_equal(obs[i], o)
     assert resets == num_envs  # every env truncated once at step 6
     envs.close()
+
+
+def test_vector_env_equals_single_envs_with_next_step_autoreset(maps):
+    num_envs, seed = 2, 3
+    envs = gymnasium.make_vec(wrappers.ENV_ID, num_envs=num_envs, vectorization_mode="vector_entry_point",
+                              maps=maps, **OPTIONS)
+    assert envs.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP  # the default
+    singles = [wrappers.UnderwaterMappingEnv(maps=maps, **OPTIONS) for _ in range(num_envs)]
+    obs, _ = envs.reset(seed=seed)
+    np.testing.assert_array_equal(obs, np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]))
+    rng = np.random.default_rng(2)
+    done = np.zeros(num_envs, bool)
+    resets = 0
+    for t in range(15):  # episodes of 6 steps, each followed by one reset call: two resets per env
+        actions = rng.integers(8, size=num_envs)
+        obs, rewards, terminated, truncated, info = envs.step(actions)
+        for i, env in enumerate(singles):
+            if done[i]:  # NEXT_STEP: this call reset env i, ignoring its action
+                o, _ = env.reset()
+                r, term, trunc = 0.0, False, False
+                resets += 1
+                assert not info["_litter_found"][i]
+            else:
+                o, r, term, trunc, step_info = env.step(int(actions[i]))
+                assert info["_litter_found"][i] and info["litter_found"][i] == step_info["litter_found"]
+            np.testing.assert_array_equal(obs[i], o)
+            assert rewards[i] == pytest.approx(r) and (terminated[i], truncated[i]) == (term, trunc)
+        done = terminated | truncated
+    assert resets == 2 * num_envs
+    assert "final_obs" not in info
+    with pytest.raises(ValueError, match="autoreset_mode"):
+        wrappers.UnderwaterMappingVectorEnv(num_envs=1, maps=maps, autoreset_mode=AutoresetMode.DISABLED, **OPTIONS)
+    envs.close()
+
+
+def test_gymnasium_vector_wrappers_work(maps):
+    from gymnasium.wrappers import vector as vw
+
+    options = {**OPTIONS, "max_steps": 4}
+    envs = vw.RecordEpisodeStatistics(
+        wrappers.UnderwaterMappingVectorEnv(num_envs=2, maps=maps, **options), buffer_length=10
+    )
+    envs.reset(seed=0)
+    returns, episode_returns = np.zeros(2), []
+    for t in range(10):  # steps 0..3 one episode, step 4 the reset, steps 5..8 the next episode
+        _, rewards, terminated, truncated, info = envs.step(np.zeros(2, int))
+        returns += rewards
+        if "episode" in info:
+            assert t in (3, 8) and info["_episode"].all()
+            np.testing.assert_array_equal(info["episode"]["l"], [4, 4])
+            np.testing.assert_allclose(info["episode"]["r"], returns)
+            episode_returns.append(returns.copy())
+            returns[:] = 0
+    assert len(episode_returns) == 2 and list(envs.length_queue) == [4, 4, 4, 4]
+
+    box = wrappers.UnderwaterMappingVectorEnv(num_envs=2, maps=maps, **options)
+    transformed = [
+        vw.NormalizeObservation(box),
+        vw.FlattenObservation(box),
+        vw.DtypeObservation(box, np.float64),
+        vw.RescaleObservation(box, 0.0, 1.0),
+        vw.TransformObservation(box, lambda o: 2 * o),
+    ]
+    shapes = [(2, 12, 12, 5), (2, 720), (2, 12, 12, 5), (2, 12, 12, 5), (2, 12, 12, 5)]
+    for env, shape in zip(transformed, shapes):
+        obs, _ = env.reset(seed=1)
+        for _ in range(5):  # across the end of an episode and the reset call
+            obs, *_ = env.step(np.zeros(2, int))
+        assert obs.shape == shape
+    raw, _ = box.reset(seed=1)
+    np.testing.assert_allclose(transformed[3].reset(seed=1)[0], (raw + 1) / 2, atol=1e-6)
+    assert transformed[2].reset(seed=1)[0].dtype == np.float64
