@@ -26,6 +26,7 @@ the actor's weights (`actor.msgpack`) and the evaluation report (`<out>/eval`).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
@@ -70,7 +71,7 @@ def make_ppo(env: UnderwaterMapping, network: str, chunk: int, **overrides: Any)
     return algo.replace(actor=actor, critic=Critic(network), eval_callback=_no_evaluation), actor
 
 
-def train(algo, key: jax.Array, minutes: float, max_steps: int | None = None, log=print):
+def train(algo, key: jax.Array, minutes: float, max_steps: int | None = None, log=functools.partial(print, flush=True)):
     """Train in chunks until the budget (wall clock, compilation included) or `max_steps` is reached.
 
     Returns the final rejax train state and the log records ({steps, seconds}).
@@ -112,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--network", choices=TORSOS, default="mlp")
     parser.add_argument("--minutes", type=float, required=True, help="wall-clock training budget, compilation included")
     parser.add_argument("--steps", type=int, default=None, help="stop earlier at this many env steps")
-    parser.add_argument("--chunk", type=int, default=65_536, help="env steps per jitted training call")
+    parser.add_argument("--chunk", type=int, default=16_384, help="env steps per jitted training call")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, required=True)
     return parser
