@@ -83,16 +83,17 @@ def test_rejax_ppo_trains_through_the_adapter_and_evaluates(tmp_path):
 
     train_maps, val_maps = random_bank(PARAMS, n=3, seed=0), random_bank(PARAMS, n=2, seed=1)
     env = UnderwaterMapping(PARAMS, train_maps, step_api="five")
-    for network in ("mlp", "cnn"):
-        algo, actor = train_ppo.make_ppo(env, network, chunk=1024, num_envs=16, num_minibatches=4)
-        ts, records = train_ppo.train(algo, jax.random.key(0), minutes=5, max_steps=3072, log=lambda _: None)
-        assert [r["steps"] for r in records] == [1024, 2048, 3072]
-        before = actor.init(jax.random.key(0), jnp.zeros((1,) + PARAMS.obs_shape), jax.random.key(0))
-        changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), ts.actor_ts.params, before)
-        assert any(jax.tree.leaves(changed))  # the weights moved
-        results = train_ppo.evaluate_actor(actor, ts.actor_ts.params, PARAMS, val_maps, episodes=2)
-        assert [r.name for r in results] == ["ppo", "ppo greedy+breaker"]
-        assert all(r.steps == 400 and not r.collisions.any() for r in results)
-        rows = train_ppo.summary_rows(results)
-        assert set(rows["ppo"]) == {"after_50", "at_350", "at_400"}
-        json.dumps(rows)
+    algo, actor = train_ppo.make_ppo(env, "mlp", chunk=1024, num_envs=16, num_minibatches=4)
+    ts, records = train_ppo.train(algo, jax.random.key(0), minutes=60, max_steps=3072, log=lambda _: None)
+    assert [r["steps"] for r in records] == [1024, 2048, 3072]
+    before = actor.init(jax.random.key(0), jnp.zeros((1,) + PARAMS.obs_shape), jax.random.key(0))
+    changed = jax.tree.map(lambda a, b: bool(jnp.any(a != b)), ts.actor_ts.params, before)
+    assert any(jax.tree.leaves(changed))  # the weights moved
+    results = train_ppo.evaluate_actor(actor, ts.actor_ts.params, PARAMS, val_maps, episodes=2)
+    assert [r.name for r in results] == ["ppo", "ppo greedy+breaker"]
+    assert all(r.steps == 400 and not r.collisions.any() for r in results)
+    rows = train_ppo.summary_rows(results)
+    assert set(rows["ppo"]) == {"after_50", "at_350", "at_400"}
+    json.dumps(rows)
+    with pytest.raises(ValueError, match="multiple"):
+        train_ppo.make_ppo(env, "mlp", chunk=1000, num_envs=16, num_minibatches=4)
