@@ -6,7 +6,9 @@
 Presets (`PRESETS`): section 5.1 `dddqn_small`, section 5.2 / Table 1
 `rainbow_large*` with the paper's hyper-parameters; `cpu`, tuned to learn
 within about an hour on a 2-core CPU (large env, collision-free, shallow
-torso, many parallel envs, larger learning rate, smaller buffer); `tiny`
+torso, many parallel envs, larger learning rate, smaller buffer); `cpu_ego`,
+the learning study's best so far (`cpu` with the egocentric view and staggered
+episode starts); `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -39,6 +41,18 @@ def _with(config: TrainConfig, **parts: dict[str, Any]) -> TrainConfig:
     return dataclasses.replace(config, **{p: dataclasses.replace(getattr(config, p), **f) for p, f in parts.items()})
 
 
+# Learns fast on a 2-core CPU: large env, collision-free, shallow torso, many envs, big lr.
+_CPU = TrainConfig(
+    env=EnvConfig(preset="large", reward_l=1.0, reward_h=25.0, collision_free=True),
+    network=NetworkConfig(algorithm="rainbow", torso="shallow", v_min=-5.0, v_max=35.0),
+    optimiser=OptimiserConfig(lr=2.5e-4, adam_eps=1.5e-4, target_update_period=1000),
+    replay=ReplayConfig(buffer_size=160_000, batch_size=64, n_step=3, gamma=0.97),
+    exploration=ExplorationConfig(decay_steps=480_000, theta_final=0.02, off_step=768_000),
+    schedule=ScheduleConfig(num_envs=32, env_steps_per_update=16, learning_starts=10_000,
+                            total_env_steps=960_000,  # about 40 minutes at ~400 env steps/s on 2 cores
+                            iterations_per_chunk=250, eval_every_env_steps=100_000, checkpoint_every_chunks=10),
+)
+
 PRESETS: dict[str, TrainConfig] = {
     # Section 5.1: DDDQN on the small map, l = 10, h = 100, Adam 1e-7, 800 steps, exploration never off.
     "dddqn_small": _with(
@@ -56,17 +70,10 @@ PRESETS: dict[str, TrainConfig] = {
     "rainbow_large_h100": _with(_PAPER_RAINBOW, env=dict(reward_h=100.0)),
     "rainbow_large_shallow": _with(_PAPER_RAINBOW, env=dict(reward_h=100.0), network=dict(torso="shallow")),
     "rainbow_large_collision_free": _with(_PAPER_RAINBOW, env=dict(collision_free=True)),
-    # Learns fast on a 2-core CPU: large env, collision-free, shallow torso, many envs, big lr.
-    "cpu": TrainConfig(
-        env=EnvConfig(preset="large", reward_l=1.0, reward_h=25.0, collision_free=True),
-        network=NetworkConfig(algorithm="rainbow", torso="shallow", v_min=-5.0, v_max=35.0),
-        optimiser=OptimiserConfig(lr=2.5e-4, adam_eps=1.5e-4, target_update_period=1000),
-        replay=ReplayConfig(buffer_size=160_000, batch_size=64, n_step=3, gamma=0.97),
-        exploration=ExplorationConfig(decay_steps=480_000, theta_final=0.02, off_step=768_000),
-        schedule=ScheduleConfig(num_envs=32, env_steps_per_update=16, learning_starts=10_000,
-                                total_env_steps=960_000,  # about 40 minutes at ~400 env steps/s on 2 cores
-                                iterations_per_chunk=250, eval_every_env_steps=100_000, checkpoint_every_chunks=10),
-    ),
+    "cpu": _CPU,
+    # The learning study's best setting so far (experiments/study.py): the network sees an
+    # agent-centred two-scale view (networks.egocentric_view) and the envs' episodes are staggered.
+    "cpu_ego": _with(_CPU, network=dict(view="egocentric"), schedule=dict(stagger_starts=True)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),
