@@ -114,9 +114,29 @@ def report(out: Path, variants: list[str], seeds: list[int]) -> str:
         mean = lambda key: np.mean([r[key] for r in runs])
         lines.append(f"| {variant} | {' '.join(VARIANTS[variant]) or '(cpu preset)'} | {len(runs)} | "
                      + " | ".join(cells) + f" | {mean('env_steps'):.0f} | {mean('updates'):.0f} | {mean('minutes'):.0f} |")
-    text = "\n".join(lines) + "\n"
+    text = "\n".join(lines) + "\n\n" + validation_table(out, variants, seeds)
     (out / "study.md").write_text(text)
     return text
+
+
+def validation_table(out: Path, variants: list[str], seeds: list[int]) -> str:
+    """Periodic validation (eval.jsonl: after 50 steps / at the end) of every run, finished or not, by env steps."""
+    curves = {}
+    for variant in variants:
+        for seed in seeds:
+            path = run_dir(out, variant, seed) / "eval.jsonl"
+            if path.exists():
+                records = [json.loads(line) for line in path.read_text().splitlines()]
+                curves[f"{variant}_s{seed}"] = {r["env_steps"]: r for r in records}
+    if not curves:
+        return ""
+    steps = sorted({s for curve in curves.values() for s in curve})
+    lines = ["| run | " + " | ".join(f"{s // 1000}k" for s in steps) + " |", "|" + "---|" * (len(steps) + 1)]
+    for name, curve in curves.items():
+        cells = [f"{curve[s]['after_50']['mean']:.1f} / {curve[s]['end']['mean']:.1f}" if s in curve else "–"
+                 for s in steps]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "Validation during training (after 50 steps / at step 400, 40 held-out maps):\n\n" + "\n".join(lines) + "\n"
 
 
 def main(argv: list[str] | None = None) -> None:
