@@ -35,6 +35,7 @@ import jax.numpy as jnp
 
 from mapping_jax.dynamics import apply_action, has_rotations, legal_actions
 from mapping_jax.litter import place_litter
+from mapping_jax.maps.bank import validate_source
 from mapping_jax.observation import observe
 from mapping_jax.sensor import binary_entropy, cast_rays, measurement_logodds
 from mapping_jax.types import EnvParams, EnvState, StepNoise
@@ -85,7 +86,14 @@ def start_position(key: chex.PRNGKey, params: EnvParams) -> chex.Array:
 
 
 def reset(key: chex.PRNGKey, params: EnvParams, maps: Any) -> tuple[chex.Array, EnvState]:
-    """Draw a map from `maps`, fresh litter, and a start pose. Returns (obs, state)."""
+    """Draw a map from `maps`, fresh litter, and a start pose. Returns (obs, state).
+
+    Raises a ValueError if `maps` cannot be used with `params` (heights out of
+    0..altitude-1, wrong shape; see `mapping_jax.maps.validate_source`),
+    checked whenever the maps are concrete arrays (called from Python, or
+    closed over by a jitted function: then once, at trace time).
+    """
+    validate_source(maps, params)
     key_map, key_litter, key_start = jax.random.split(key, 3)
     draw = maps.sample(key_map)
     litter = place_litter(key_litter, draw.heights, params)
@@ -239,6 +247,7 @@ def step_auto_reset(
     observation and state of the finished episode are in
     info["final_observation"] and info["final_state"] (gymnax convention).
     """
+    validate_source(maps, params)
     key_step, key_reset = jax.random.split(key)
     obs, next_state, reward, terminated, truncated, info = step(key_step, state, action, params)
     _, reset_state = reset(key_reset, params, maps)

@@ -14,9 +14,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal
+from typing import Any, Literal
 
 import chex
+import numpy as np
 from flax import struct
 
 ActionSet = Literal["planar4", "planar8", "full"]
@@ -42,6 +43,96 @@ def entropy_threshold_logodds(h_max: float) -> float:
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if entropy(mid) > h_max else (lo, mid)
     return hi
+
+
+MAX_GRID_SIZE = 256  # per axis: far above the paper's 32, far below what exhausts memory
+TUPLE_FIELDS = ("grid_shape", "ray_accuracy", "litter_layer_probability")
+
+
+def _is_int(value: Any) -> bool:
+    """A true integer (Python or NumPy), not a bool and not an integral float."""
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
+
+
+def _is_real(value: Any) -> bool:
+    """A real number (int or float, Python or NumPy), not a bool; NaN and inf included."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def _in(value: float, low: float, high: float, low_open: bool = True, high_open: bool = False) -> bool:
+    """low < value <= high (or with closed/open ends as asked); False for NaN."""
+    above = value > low if low_open else value >= low
+    below = value < high if high_open else value <= high
+    return bool(above and below)
+
+
+def _problems(p: "EnvParams") -> list[str]:
+    """Every problem of an EnvParams, each naming its field; [] if it is valid."""
+    problems: list[str] = []
+
+    def integer(name: str, low: int, high: int | None = None, what: str = "") -> bool:
+        value = getattr(p, name)
+        bound = f"{low}..{high}" if high is not None else f">= {low}"
+        if not _is_int(value) or value < low or (high is not None and value > high):
+            problems.append(f"{name} must be an integer {bound}{what}, got {value!r}")
+            return False
+        return True
+
+    def real(name: str, ok, range_text: str) -> bool:
+        value = getattr(p, name)
+        if not _is_real(value) or not ok(float(value)):
+            problems.append(f"{name} must be a number in {range_text}, got {value!r}")
+            return False
+        return True
+
+    def numbers(name: str, ok, range_text: str, odd: bool = False) -> bool:
+        value = getattr(p, name)
+        if not isinstance(value, tuple) or not value or not all(_is_real(v) for v in value):
+            problems.append(f"{name} must be a non-empty tuple of numbers, got {value!r}")
+            return False
+        if odd and len(value) % 2 == 0:
+            problems.append(f"{name} needs an odd number of rays, got {len(value)}")
+        if not all(ok(float(v)) for v in value):
+            problems.append(f"{name} values must be in {range_text}, got {value!r}")
+            return False
+        return True
+
+    def choice(name: str, options: tuple[str, ...]) -> None:
+        value = getattr(p, name)
+        if not isinstance(value, str) or value not in options:
+            problems.append(f"{name} must be {', '.join(options[:-1])} or {options[-1]}, got {value!r}")
+
+    grid = p.grid_shape
+    grid_ok = (isinstance(grid, tuple) and len(grid) == 3 and all(_is_int(v) for v in grid)
+               and all(2 <= v <= MAX_GRID_SIZE for v in grid))
+    if not grid_ok:
+        problems.append(f"grid_shape must be three integer sizes (X, Y, Z) in 2..{MAX_GRID_SIZE}, got {grid!r}")
+    if integer("n_beams", 1) and p.n_beams % 2 == 0:
+        problems.append(f"n_beams must be odd and positive, got {p.n_beams}")
+    rays_ok = numbers("ray_accuracy", lambda c: _in(c, 0.5, 1.0), "(0.5, 1]", odd=True)
+    psi_ok = real("decay_psi", lambda v: _in(v, 0.0, 1.0), "(0, 1]")
+    real("fan_deg", lambda v: _in(v, 0.0, 180.0, high_open=True), "(0, 180) degrees")
+    real("opening_deg", lambda v: _in(v, 0.0, 180.0, high_open=True), "(0, 180) degrees")
+    range_ok = integer("sensor_range", 1, MAX_GRID_SIZE)
+    integer("samples_per_voxel", 1, 64)
+    if rays_ok and psi_ok and range_ok and max(p.ray_accuracy) * p.decay_psi**p.sensor_range <= 0.5:
+        problems.append("ray_accuracy, decay_psi, sensor_range: the accuracy psi^range * C_l must stay above 0.5 "
+                        "or measurements carry no information")
+    if grid_ok:
+        integer("altitude", 1, grid[2] - 1, what=" (1..Z-1)")
+        integer("litter_count", 1, grid[0] * grid[1], what=" (1..X*Y)")
+    choice("action_set", ("planar4", "planar8", "full"))
+    choice("collision_mode", ("terminate", "forbid"))
+    choice("start", ("random", "centre"))
+    integer("max_steps", 1)
+    numbers("litter_layer_probability", lambda v: _in(v, 0.0, 1.0, low_open=False), "[0, 1]")
+    real("reward_l", lambda v: v > 0, "(0, inf] (inf switches the term off)")
+    real("reward_h", lambda v: v > 0, "(0, inf] (inf switches the term off)")
+    real("collision_penalty", lambda v: _in(v, -math.inf, 0.0), "(-inf, 0] (a penalty, finite)")
+    real("belief_threshold", lambda v: _in(v, 0.5, 1.0, high_open=True), "(0.5, 1)")
+    real("entropy_threshold", lambda v: _in(v, 0.0, math.log(2.0), high_open=True), "(0, log 2)")
+    integer("breaker_window", 1)
+    return problems
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,45 +167,13 @@ class EnvParams:
     breaker_window: int = 22  # positions kept for the oscillation breaker (section 5.2)
 
     def __post_init__(self) -> None:
-        x, y, z = self.grid_shape
-        problems = []
-        if min(self.grid_shape) < 2 or len(self.grid_shape) != 3:
-            problems.append(f"grid_shape must be three sizes >= 2, got {self.grid_shape}")
-        if self.n_beams < 1 or self.n_beams % 2 == 0:
-            problems.append(f"n_beams must be odd and positive, got {self.n_beams}")
-        if len(self.ray_accuracy) % 2 == 0:
-            problems.append(f"ray_accuracy needs an odd number of rays, got {len(self.ray_accuracy)}")
-        if any(not 0.5 < c <= 1.0 for c in self.ray_accuracy):
-            problems.append(f"ray_accuracy values must be in (0.5, 1], got {self.ray_accuracy}")
-        if not 0.0 < self.decay_psi <= 1.0:
-            problems.append(f"decay_psi must be in (0, 1], got {self.decay_psi}")
-        if self.sensor_range < 1 or self.samples_per_voxel < 1:
-            problems.append("sensor_range and samples_per_voxel must be >= 1")
-        if max(self.ray_accuracy, default=1.0) * self.decay_psi**self.sensor_range <= 0.5:
-            problems.append("accuracy psi^range * C_l must stay above 0.5 or measurements carry no information")
-        if not 0 < self.altitude < z:
-            problems.append(f"altitude must be in 1..Z-1={z - 1}, got {self.altitude}")
-        if self.action_set not in ("planar4", "planar8", "full"):
-            problems.append(f"action_set must be planar4, planar8 or full, got {self.action_set!r}")
-        if self.collision_mode not in ("terminate", "forbid"):
-            problems.append(f"collision_mode must be terminate or forbid, got {self.collision_mode!r}")
-        if self.start not in ("random", "centre"):
-            problems.append(f"start must be random or centre, got {self.start!r}")
-        if self.max_steps < 1:
-            problems.append(f"max_steps must be >= 1, got {self.max_steps}")
-        if not 0 < self.litter_count <= x * y:
-            problems.append(f"litter_count must be in 1..X*Y={x * y}, got {self.litter_count}")
-        if any(not 0.0 <= p <= 1.0 for p in self.litter_layer_probability):
-            problems.append("litter_layer_probability values must be in [0, 1]")
-        if not self.reward_l > 0 or not self.reward_h > 0:
-            problems.append("reward_l and reward_h must be positive (math.inf switches a term off)")
-        if not 0.5 < self.belief_threshold < 1.0:
-            problems.append(f"belief_threshold must be in (0.5, 1), got {self.belief_threshold}")
-        if self.breaker_window < 1:
-            problems.append("breaker_window must be >= 1")
+        for name in TUPLE_FIELDS:  # lists and arrays become tuples, so the params stay hashable
+            value = getattr(self, name)
+            if isinstance(value, (list, np.ndarray)):
+                object.__setattr__(self, name, tuple(np.asarray(value).tolist()))
+        problems = _problems(self)
         if problems:
             raise ValueError("invalid EnvParams: " + "; ".join(problems))
-        entropy_threshold_logodds(self.entropy_threshold)  # validates it
 
     # ---- presets -----------------------------------------------------------
     @classmethod

@@ -16,6 +16,8 @@ all shipped real maps, `mapping_jax.maps.default_bank(params)`).
 Spaces: observation Box([-1, 1], float32, params.obs_shape), i.e. (X + 2, Y + 2, 5)
 channels last (see `mapping_jax.observation`); action Discrete(params.n_actions).
 Episodes truncate at `params.max_steps` inside the env (no TimeLimit wrapper).
+`step` raises a ValueError for an action outside the space (a float, 99, -1);
+the maps are validated against the params when the env is made.
 
 Keys (so that a rollout equals the functional API step for step). The env
 keeps one JAX key chain: `reset(seed=s)` restarts it at `jax.random.PRNGKey(s)`;
@@ -40,6 +42,7 @@ info["_final_obs"] is True). The other info entries are the env's step infos
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import gymnasium
@@ -51,6 +54,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from mapping_jax import env as functional
+from mapping_jax.maps.bank import validate_source
 from mapping_jax.types import EnvParams
 
 ENV_ID = "mapping_jax/UnderwaterMapping-v0"
@@ -76,6 +80,21 @@ def _default_maps(params: EnvParams):
 def _spaces(params: EnvParams) -> tuple[spaces.Box, spaces.Discrete]:
     observation = spaces.Box(low=-1.0, high=1.0, shape=params.obs_shape, dtype=np.float32)
     return observation, spaces.Discrete(params.n_actions)
+
+
+def _check_actions(actions: Any, space: spaces.Discrete, shape: tuple[int, ...]) -> np.ndarray:
+    """`actions` as an int array of `shape`, or a ValueError if any is outside the Discrete space."""
+    array = np.asarray(actions)
+    if array.dtype.kind not in "iu" or array.size != math.prod(shape):
+        raise ValueError(
+            f"actions must be {'an integer' if not shape else f'{shape[0]} integers'} in 0..{space.n - 1} "
+            f"(the action space is Discrete({space.n})), got {actions!r}"
+        )
+    array = array.reshape(shape)
+    bad = (array < 0) | (array >= space.n)
+    if bad.any():
+        raise ValueError(f"action {array[bad].flat[0]} is outside the action space Discrete({space.n}) (0..{space.n - 1})")
+    return array
 
 
 def _render_belief(state, params: EnvParams, scale: int = 8) -> np.ndarray:
@@ -106,7 +125,7 @@ class UnderwaterMappingEnv(gymnasium.Env):
         **overrides: Any,
     ) -> None:
         self.params = make_params(preset, params, **overrides)
-        self.maps = _default_maps(self.params) if maps is None else maps
+        self.maps = validate_source(_default_maps(self.params) if maps is None else maps, self.params)
         self.observation_space, self.action_space = _spaces(self.params)
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
@@ -133,6 +152,7 @@ class UnderwaterMappingEnv(gymnasium.Env):
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self.state is None:
             raise RuntimeError("call reset() before step()")
+        action = _check_actions(action, self.action_space, ())
         obs, self.state, reward, terminated, truncated, info = self._step_fn(
             self._next_key(), self.state, jnp.asarray(action, jnp.int32)
         )
@@ -159,7 +179,7 @@ class UnderwaterMappingVectorEnv(VectorEnv):
         **overrides: Any,
     ) -> None:
         self.params = make_params(preset, params, **overrides)
-        self.maps = _default_maps(self.params) if maps is None else maps
+        self.maps = validate_source(_default_maps(self.params) if maps is None else maps, self.params)
         self.num_envs = int(num_envs)
         self.single_observation_space, self.single_action_space = _spaces(self.params)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -208,7 +228,7 @@ class UnderwaterMappingVectorEnv(VectorEnv):
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         if self.state is None:
             raise RuntimeError("call reset() before step()")
-        actions = jnp.asarray(np.asarray(actions).reshape(self.num_envs), jnp.int32)
+        actions = jnp.asarray(_check_actions(actions, self.single_action_space, (self.num_envs,)), jnp.int32)
         self._keys, obs, self.state, reward, terminated, truncated, step_info, final_obs = self._step_fn(
             self._keys, self.state, actions
         )

@@ -64,7 +64,30 @@ def test_presets_match_the_paper():
         (dict(litter_count=5000), "litter_count"),
         (dict(grid_shape=(1, 32, 24)), "grid_shape"),
         (dict(entropy_threshold=0.9), "entropy_threshold"),
-        (dict(reward_h=0.0), "reward_l and reward_h"),
+        (dict(reward_h=0.0), "reward_h must be"),
+        # issue 11: types and ranges that used to fail later, deep inside JAX, or not at all
+        (dict(grid_shape=(32, 32)), "grid_shape must be three integer sizes"),
+        (dict(grid_shape=(32.5, 32, 24)), "grid_shape must be three integer sizes"),
+        (dict(grid_shape=(4096, 4096, 24)), r"grid_shape must be three integer sizes \(X, Y, Z\) in 2\.\.256"),
+        (dict(n_beams=3.5), "n_beams must be an integer"),
+        (dict(n_beams=True), "n_beams must be an integer"),
+        (dict(litter_layer_probability=()), "litter_layer_probability must be a non-empty tuple"),
+        (dict(litter_layer_probability=(0.5, math.nan)), "litter_layer_probability values"),
+        (dict(opening_deg=math.nan), r"opening_deg must be a number in \(0, 180\)"),
+        (dict(opening_deg=-5.0), "opening_deg must be"),
+        (dict(fan_deg=-82.0), "fan_deg must be"),
+        (dict(fan_deg=0.0), "fan_deg must be"),
+        (dict(fan_deg=720.0), "fan_deg must be"),
+        (dict(fan_deg="wide"), "fan_deg must be"),
+        (dict(collision_penalty=5.0), "collision_penalty must be"),
+        (dict(collision_penalty=math.nan), "collision_penalty must be"),
+        (dict(max_steps=10.5), "max_steps must be an integer"),
+        (dict(decay_psi=math.nan), "decay_psi must be"),
+        (dict(sensor_range=2.5), "sensor_range must be an integer"),
+        (dict(altitude=14.0), "altitude must be an integer"),
+        (dict(ray_accuracy=0.9), "ray_accuracy must be a non-empty tuple"),
+        (dict(start=["centre"]), "start must be"),
+        (dict(belief_threshold=math.nan), "belief_threshold must be"),
     ],
 )
 def test_impossible_configs_raise_clear_errors(overrides, message):
@@ -72,6 +95,20 @@ def test_impossible_configs_raise_clear_errors(overrides, message):
         EnvParams.large(**overrides)
     with pytest.raises(ValueError, match="unknown preset"):
         EnvParams.preset("medium")
+
+
+def test_every_bad_field_is_named_in_one_error():
+    with pytest.raises(ValueError) as info:
+        EnvParams.large(n_beams=3.5, fan_deg=720.0, collision_penalty=5.0, max_steps=0)
+    text = str(info.value)
+    assert all(name in text for name in ("n_beams", "fan_deg", "collision_penalty", "max_steps"))
+
+
+def test_sequences_become_tuples_so_params_stay_hashable():
+    params = EnvParams.large(grid_shape=[16, 16, 24], ray_accuracy=np.array([0.9, 0.95, 0.9]))
+    assert params == EnvParams.large(grid_shape=(16, 16, 24)) and isinstance(params.grid_shape, tuple)
+    hash(params)
+    assert jax.jit(lambda p: p.grid_shape[0], static_argnums=0)(params) == 16
 
 
 # ---- legality and collisions ----------------------------------------------------------------------
@@ -334,3 +371,24 @@ def test_first_occurrence_marks_one_ray_per_cell():
     cells = jnp.array([5, 3, 5, 7, 3, 9], jnp.int32)
     valid = jnp.array([False, True, True, True, True, True])
     np.testing.assert_array_equal(env.first_occurrence(cells, valid, 10), [0, 1, 1, 1, 0, 1])
+
+
+# ---- maps handed to reset ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("low, high", [(15, 22), (-3, 10)])
+def test_reset_rejects_maps_out_of_the_height_range(large, key, low, high):
+    from mapping_jax.maps import MapBank, TerrainGenerator
+
+    heights = np.random.default_rng(0).integers(low, high + 1, (2, 32, 32))
+    heights[0, 0, :2] = low, high
+    bad = MapBank(jnp.asarray(heights, jnp.int32))
+    message = rf"map heights span {low}\.\.{high} but must lie in 0\.\.13"
+    with pytest.raises(ValueError, match=message):
+        env.reset(key, large, bad)
+    with pytest.raises(ValueError, match=message):  # maps closed over by a jitted function: checked at trace time
+        jax.jit(lambda k: env.reset(k, large, bad))(key)
+    with pytest.raises(ValueError, match=message):
+        jax.vmap(env.reset, in_axes=(0, None, None))(jax.random.split(key, 2), large, bad)
+    with pytest.raises(ValueError, match="generated heights span"):
+        env.reset(key, large, TerrainGenerator(shape=(32, 32), levels=(5, 20)))

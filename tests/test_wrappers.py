@@ -98,3 +98,37 @@ def test_vector_env_equals_single_envs_with_same_step_autoreset(maps):
             np.testing.assert_array_equal(obs[i], o)
     assert resets == num_envs  # every env truncated once at step 6
     envs.close()
+
+
+@pytest.mark.parametrize("action", [99, -1, 8, 3.7, np.float32(2.0), "3", [1, 2]])
+def test_step_rejects_actions_outside_the_space(maps, action):
+    env = wrappers.UnderwaterMappingEnv(maps=maps, **OPTIONS)
+    env.reset(seed=0)
+    before = env.state
+    with pytest.raises(ValueError, match=r"Discrete\(8\)"):
+        env.step(action)
+    assert env.state is before  # nothing happened
+    env.step(np.int64(7))  # in the space: accepted
+
+
+def test_vector_step_rejects_actions_outside_the_space(maps):
+    envs = wrappers.UnderwaterMappingVectorEnv(num_envs=3, maps=maps, **OPTIONS)
+    envs.reset(seed=0)
+    for actions in ([0, 1, 99], [0, -1, 2], np.array([0.0, 1.0, 2.0]), [0, 1]):
+        with pytest.raises(ValueError, match=r"Discrete\(8\)"):
+            envs.step(actions)
+    envs.step(np.array([0, 1, 7]))
+
+
+@pytest.mark.parametrize("low, high", [(15, 22), (-3, 10)])
+def test_envs_reject_maps_out_of_the_height_range(low, high):
+    heights = np.random.default_rng(0).integers(low, high + 1, (2, 10, 10))
+    heights[0, 0, :2] = low, high
+    bad = MapBank(jnp.asarray(heights, jnp.int32))
+    message = rf"map heights span {low}\.\.{high} but must lie in 0\.\.13"
+    with pytest.raises(ValueError, match=message):
+        wrappers.UnderwaterMappingEnv(maps=bad, **OPTIONS)
+    with pytest.raises(ValueError, match=message):
+        wrappers.UnderwaterMappingVectorEnv(num_envs=2, maps=bad, **OPTIONS)
+    with pytest.raises(ValueError, match="maps are"):
+        wrappers.UnderwaterMappingEnv(maps=MapBank(jnp.full((1, 12, 12), 5, jnp.int32)), **OPTIONS)

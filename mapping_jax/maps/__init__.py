@@ -28,6 +28,7 @@ from mapping_jax.maps.bank import (
     shipped_maps,
     shipped_split,
     split_bank,
+    validate_source,
 )
 from mapping_jax.maps.generator import TerrainGenerator
 from mapping_jax.maps.loaders import (
@@ -65,4 +66,5 @@ __all__ = [
     "shipped_maps",
     "shipped_split",
     "split_bank",
+    "validate_source",
 ]

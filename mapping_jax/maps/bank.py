@@ -166,6 +166,25 @@ class MapBank:
         return MapBank(heights=self.heights[indices], ids=self.ids[indices], augment=self.augment)
 
 
+def validate_source(source, params):
+    """`source.validate(params)` where the source has one and its arrays are concrete; returns source.
+
+    Every entry point that is handed maps (`reset`, the gymnasium envs, the
+    evaluation protocol, the trainer) calls this once, outside the jitted
+    step: maps out of the height range would otherwise give silent garbage
+    (an agent inside the seafloor, observations outside [-1, 1]). Inside a
+    jit trace whose maps are arguments (tracers) nothing can be checked, so
+    nothing is: check them where they are handed over.
+    """
+    check = getattr(source, "validate", None)
+    if check is not None:
+        try:
+            check(params)
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            pass
+    return source
+
+
 def sample_map(key: chex.PRNGKey, source) -> MapDraw:
     """Draw one map from any map source (`MapBank`, `TerrainGenerator`, ...): `source.sample(key)`."""
     return source.sample(key)

@@ -145,6 +145,18 @@ class TerrainGenerator:
         n_x, n_y, _ = params.grid_shape
         return cls(shape=(n_x, n_y), levels=tuple(levels or params.height_range), **options)
 
+    def validate(self, params) -> "TerrainGenerator":
+        """Raise a ValueError if these maps cannot be used with `params` (as `MapBank.validate`)."""
+        if tuple(self.shape) != tuple(params.grid_shape[:2]):
+            raise ValueError(f"generated maps are {tuple(self.shape)} but the env grid is {params.grid_shape[:2]}")
+        lo, hi = self.levels
+        if not 0 <= lo < hi < params.altitude:
+            raise ValueError(
+                f"generated heights span {lo}..{hi} but must lie in 0..{params.altitude - 1} (below the flight "
+                f"altitude {params.altitude}); use levels = params.height_range = {params.height_range}"
+            )
+        return self
+
     def relief(self, key: chex.PRNGKey) -> chex.Array:
         """(X, Y) float32 relief before quantisation (arbitrary units, low = valley)."""
         n_x, n_y = self.shape
