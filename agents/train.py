@@ -57,6 +57,7 @@ from agents.networks import QNetwork, categorical_support
 from agents.replay import (importance_weights, rank_leaf_values, set_last_wins, sum_tree_build,
                            sum_tree_sample, sum_tree_set)
 from mapping_jax.env import step_auto_reset, reset
+from mapping_jax.maps.bank import validate_source
 from mapping_jax.observation import observe
 from mapping_jax.types import EnvParams, EnvState
 
@@ -243,6 +244,7 @@ def make_train(config: TrainConfig, train_maps: Any) -> TrainFns:
     `get(map_id, aug) -> MapDraw` (to rebuild stored observations): a MapBank.
     """
     env_params = config.env_params()
+    validate_source(train_maps, env_params)
     network = make_network(config, env_params)
     optimizer = make_optimizer(config)
     num_envs, rows_cap = config.num_envs, config.buffer_rows
@@ -723,7 +725,7 @@ def load_run(run_dir) -> tuple[TrainConfig, QNetwork, Variables]:
     """(config, network, online variables) of the latest policy saved in a run directory."""
     from pathlib import Path
 
-    from agents.checkpoint import latest_checkpoint, load_checkpoint
+    from agents.checkpoint import CheckpointError, load_latest
 
     run_dir = Path(run_dir)
     config_path = run_dir / CONFIG_FILE
@@ -732,12 +734,12 @@ def load_run(run_dir) -> tuple[TrainConfig, QNetwork, Variables]:
     config = TrainConfig.from_json(config_path.read_text())
     env_params = config.env_params()
     network = make_network(config, env_params)
-    path = latest_checkpoint(run_dir / POLICY_DIR)
-    if path is None:
-        raise FileNotFoundError(f"{run_dir} has no saved policy yet (no complete {POLICY_DIR}/ checkpoint)")
     obs = jnp.zeros((1,) + env_params.obs_shape, jnp.float32)
     template = dict(jax.eval_shape(network.init, jax.random.PRNGKey(0), obs))
-    variables, _ = load_checkpoint(path, template)
+    try:
+        variables, _, _ = load_latest(run_dir / POLICY_DIR, template)
+    except CheckpointError as error:
+        raise FileNotFoundError(f"{run_dir} has no intact saved policy ({error})") from None
     return config, network, jax.tree.map(jnp.asarray, variables)
 
 

@@ -50,7 +50,8 @@ import numpy as np
 from agents.policies import BUILTIN, LAWN_MOWER_START, Policy, builtin_policy, with_breaker
 from mapping_jax import env
 from mapping_jax.litter import place_litter
-from mapping_jax.maps import MapBank, default_bank, load_bank, shipped_split
+from mapping_jax.cli import exit_with_error
+from mapping_jax.maps import MapBank, default_bank, load_bank, shipped_split, validate_source
 from mapping_jax.observation import observe
 from mapping_jax.types import EnvParams
 
@@ -271,8 +272,7 @@ def evaluate(
     if steps < 1 or episodes < 1:
         raise ValueError(f"need steps >= 1 and episodes >= 1, got steps={steps}, episodes={episodes}")
     params = evaluation_params(params, steps)
-    if tuple(maps.heights.shape[1:]) != params.grid_shape[:2]:
-        raise ValueError(f"maps are {tuple(maps.heights.shape[1:])}, the env grid is {params.grid_shape[:2]}")
+    validate_source(maps, params)
     xy = start_xy(policy.start if start is None else start, params)
     snapshot_steps = tuple(int(s) for s in (default_snapshot_steps(steps) if snapshot_steps is None else snapshot_steps))
     if any(not 0 <= s <= steps for s in snapshot_steps):
@@ -342,6 +342,7 @@ def record_episode(
     """
     steps = params.max_steps if steps is None else int(steps)
     params = evaluation_params(params, steps)
+    validate_source(maps, params)
     xy = start_xy(policy.start if start is None else start, params)
     static_init, dynamic_init = partition(policy.init)
     rollout = _setup(dynamic_init, maps, jnp.int32(seed), jnp.array([episode], jnp.int32),
@@ -551,7 +552,7 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
         field, sep, text = item.partition("=")
         field = field.strip()
         if not sep or field not in fields:
-            raise SystemExit(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {', '.join(sorted(fields))}")
         try:
             overrides[field] = ast.literal_eval(text.strip())
         except (ValueError, SyntaxError):
@@ -559,8 +560,28 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
     return overrides
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    """Raise a ValueError naming the first impossible count among the arguments."""
+    for name in ("episodes", "steps", "chunk"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ValueError(f"--{name} must be >= 1, got {value}")
+    if not 0 <= args.episode_view < args.episodes:
+        raise ValueError(f"--episode-view must be an episode in 0..{args.episodes - 1}, got {args.episode_view}")
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """The command line; an ordinary mistake ends in one `error:` line and exit status 2."""
     args = build_parser().parse_args(argv)
+    try:
+        check_arguments(args)
+        return run(args)
+    except (ValueError, OSError) as error:  # MapFormatError is a ValueError; FileNotFoundError an OSError
+        exit_with_error(error)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Evaluate the agents of the parsed command line and write the report."""
     overrides = parse_overrides(args.overrides)
     params = EnvParams.preset(args.preset, **overrides)
     maps = resolve_maps(args.maps, params)

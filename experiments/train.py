@@ -12,9 +12,11 @@ The run directory holds:
   checkpoints/ckpt-*/    the whole TrainState (params, target, Adam, replay, env states, key)
   policy/ckpt-*/         the online network only, for `agents.train.policy_from_run`
 
-Resuming restores the state of the last checkpoint and truncates the metric
+Resuming restores the state of the last checkpoint (if it is damaged, the
+older intact one kept beside it, with a warning) and truncates the metric
 files to what they were at that checkpoint, so the resumed run continues
-exactly as an uninterrupted one. `--steps` / `--minutes` bound this
+exactly as an uninterrupted one. If no checkpoint is intact the command stops
+with an error and leaves every file of the run as it is. `--steps` / `--minutes` bound this
 invocation: the run stops at a chunk boundary, checkpoints and exits (a
 later --resume continues; a larger --steps extends total_env_steps).
 
@@ -38,7 +40,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from agents.checkpoint import latest_checkpoint, load_checkpoint, read_meta, save_checkpoint
+from agents.checkpoint import CheckpointError, checkpoints_newest_first, latest_checkpoint, load_latest, save_checkpoint
 from agents.config import PRESETS, TrainConfig, apply_overrides, get_config
 from agents.train import (
     CHECKPOINT_DIR,
@@ -49,6 +51,7 @@ from agents.train import (
     make_train,
     summarize_chunk,
 )
+from mapping_jax.cli import exit_with_error
 
 METRICS_FILE = "metrics.jsonl"
 EVAL_FILE = "eval.jsonl"
@@ -73,9 +76,18 @@ def _count_lines(path: Path) -> int:
     return len(path.read_text().splitlines()) if path.exists() else 0
 
 
+def _json_safe(value: Any) -> Any:
+    """NaN and inf (no episode ended in a chunk, no update yet) become None: strict JSON has no NaN."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    return value
+
+
 def _append_json(path: Path, record: dict[str, Any]) -> None:
     with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+        f.write(json.dumps(_json_safe(record), allow_nan=False) + "\n")
 
 
 def validate(config: TrainConfig, apply_fn: GreedyQ, variables, maps) -> dict[str, Any]:
@@ -100,10 +112,12 @@ def plot_curves(run_dir: Path) -> None:
 
     metrics = [json.loads(l) for l in (run_dir / METRICS_FILE).read_text().splitlines()] if (run_dir / METRICS_FILE).exists() else []
     evals = [json.loads(l) for l in (run_dir / EVAL_FILE).read_text().splitlines()] if (run_dir / EVAL_FILE).exists() else []
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    n_panels = (2 if metrics else 0) + (1 if evals else 0)  # no empty panel for missing data
+    fig, axes = plt.subplots(1, max(1, n_panels), figsize=(5 * max(1, n_panels), 4), squeeze=False)
+    axes = list(axes[0])
     if metrics:
         steps = np.array([m["env_steps"] for m in metrics])
-        litter = np.array([m["litter_found"] for m in metrics], dtype=float)
+        litter = np.array([m["litter_found"] for m in metrics], dtype=float)  # null -> NaN
         ok = np.isfinite(litter)
         axes[0].plot(steps[ok], litter[ok], ".", ms=3, alpha=0.5, label="per chunk")
         if ok.sum() >= 5:
@@ -120,33 +134,47 @@ def plot_curves(run_dir: Path) -> None:
         axes[1].set_xlabel("env steps")
     if evals:
         steps = np.array([e["env_steps"] for e in evals], dtype=float)  # floats: scientific tick labels
-        axes[2].errorbar(steps, [e["end"]["mean"] for e in evals], yerr=[e["end"]["std"] for e in evals],
-                         fmt="o-", label="at end")
-        axes[2].errorbar(steps, [e["after_50"]["mean"] for e in evals], yerr=[e["after_50"]["std"] for e in evals],
-                         fmt="s-", label="after 50 steps")
-        axes[2].set_title("validation maps: litter found (greedy + breaker)")
-        axes[2].set_xlabel("env steps")
-        axes[2].legend()
+        axes[-1].errorbar(steps, [e["end"]["mean"] for e in evals], yerr=[e["end"]["std"] for e in evals],
+                          fmt="o-", label="at end")
+        axes[-1].errorbar(steps, [e["after_50"]["mean"] for e in evals], yerr=[e["after_50"]["std"] for e in evals],
+                          fmt="s-", label="after 50 steps")
+        axes[-1].set_title("validation maps: litter found (greedy + breaker)")
+        axes[-1].set_xlabel("env steps")
+        axes[-1].legend()
     fig.tight_layout()
     fig.savefig(run_dir / PLOT_FILE, dpi=100)
     plt.close(fig)
 
 
 def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
-    """The run's config: from `out/config.json` when resuming, else preset + overrides. (config, resuming)."""
+    """The run's config: from `out/config.json` when resuming, else preset + overrides. (config, resuming).
+
+    `--resume` continues the run in `--out` if it holds one (config.json and a
+    checkpoint folder; damaged checkpoints are handled when loading), or
+    starts a new one where `--config` is given and `--out` holds no run.
+    Raises ValueError / FileExistsError with the reason otherwise; never
+    treats a run with damaged checkpoints as a new one.
+    """
     out = Path(args.out)
     saved = out / CONFIG_FILE
-    resuming = bool(args.resume) and saved.exists() and latest_checkpoint(out / CHECKPOINT_DIR) is not None
-    if resuming:
+    if args.resume and saved.exists():
+        if not checkpoints_newest_first(out / CHECKPOINT_DIR):
+            raise ValueError(f"--resume: {out} holds a run but no checkpoint to resume from (it stopped before its "
+                             "first checkpoint); start again in a new --out")
         config = TrainConfig.from_json(saved.read_text())
         if args.config and args.config != config.name:
             raise ValueError(f"--resume: {out} holds a {config.name!r} run, not {args.config!r}")
+        resuming = True
     else:
+        if args.resume and not args.config:
+            raise ValueError(f"--resume: {out} holds no run to resume (no {CONFIG_FILE}); "
+                             "start a new one with --config NAME")
         if not args.config:
             raise ValueError("--config is required for a new run")
-        if saved.exists() and not args.resume:
+        if saved.exists():
             raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
         config = get_config(args.config)
+        resuming = False
     overrides = list(args.set or [])
     if args.steps is not None:
         overrides.append(f"total_env_steps={args.steps}")
@@ -168,15 +196,15 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
     fns = make_train(config, train_maps)
     apply_fn = GreedyQ(fns.network)
 
-    state = fns.init(jax.random.PRNGKey(config.seed))
-    if resuming:
-        path = latest_checkpoint(out / CHECKPOINT_DIR)
-        host_state, meta = load_checkpoint(path, state)
+    key = jax.random.PRNGKey(config.seed)
+    if resuming:  # the state's structure is enough to load into (no need to build a fresh one)
+        host_state, meta, path = load_latest(out / CHECKPOINT_DIR, jax.eval_shape(fns.init, key))
         state = jax.device_put(host_state)
         _truncate_lines(out / METRICS_FILE, meta["metrics_lines"])
         _truncate_lines(out / EVAL_FILE, meta["eval_lines"])
         print(f"resumed from {path} at env step {meta['env_steps']}", flush=True)
     else:
+        state = fns.init(key)
         for name in (METRICS_FILE, EVAL_FILE):
             (out / name).unlink(missing_ok=True)
 
@@ -195,10 +223,11 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
     bar = tqdm(total=config.num_chunks * config.env_steps_per_chunk, initial=env_steps, unit="step",
                disable=not progress, dynamic_ncols=True, desc=config.name)
     last_saved = chunks_done
+    last_litter = "-"  # litter of the last chunk in which episodes ended (most chunks end none)
     try:
         while chunks_done < config.num_chunks:
             if deadline is not None and time.time() > deadline:
-                print(f"time budget of {minutes} min reached", flush=True)
+                bar.write(f"time budget of {minutes} min reached")
                 break
             t0 = time.time()
             state, metrics = fns.chunk(state)
@@ -211,8 +240,10 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
                           updates_per_s=summary["updates_in_chunk"] / elapsed, **summary)
             _append_json(out / METRICS_FILE, record)
             bar.update(config.env_steps_per_chunk)
+            if math.isfinite(summary["litter_found"]):
+                last_litter = f"{summary['litter_found']:.1f}"
             bar.set_postfix(sps=f"{record['env_steps_per_s']:.0f}", ups=f"{record['updates_per_s']:.1f}",
-                            litter=f"{summary['litter_found']:.1f}", eps=f"{summary['epsilon']:.2f}",
+                            litter=last_litter, eps=f"{summary['epsilon']:.2f}",
                             loss=f"{summary['loss']:.3f}")
             previous = env_steps - config.env_steps_per_chunk
             if (evaluate and config.eval_every_env_steps
@@ -241,7 +272,7 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", choices=sorted(PRESETS), help="preset name (required for a new run)")
     parser.add_argument("--out", required=True, help="run directory")
@@ -257,16 +288,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
+    if args.minutes is not None and not args.minutes > 0:
+        exit_with_error(f"--minutes must be a positive number of minutes, got {args.minutes}")
     try:
         config, resuming = resolve_config(args)
     except (ValueError, FileExistsError) as error:
-        sys.exit(f"error: {error}")
+        exit_with_error(error)
     print(config.to_json(), flush=True)
     print(f"replay: {config.buffer_rows} rows x {config.num_envs} envs, "
           f"{bytes_per_transition(config)} bytes/transition, "
           f"{bytes_per_transition(config) * config.buffer_rows * config.num_envs / 2**20:.0f} MiB", flush=True)
-    train(config, Path(args.out), resuming, minutes=args.minutes, progress=not args.no_progress,
-          evaluate=not args.no_eval)
+    try:
+        train(config, Path(args.out), resuming, minutes=args.minutes, progress=not args.no_progress,
+              evaluate=not args.no_eval)
+    except CheckpointError as error:  # every checkpoint damaged: the run's files are left as they are
+        exit_with_error(f"{error}; the run's files were left untouched")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from agents.checkpoint import latest_checkpoint, load_checkpoint, read_meta, save_checkpoint
+from agents.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint, load_latest, read_meta, save_checkpoint
 
 
 def _tree(seed: int = 0):
@@ -69,3 +69,61 @@ def test_mismatched_template_raises(tmp_path):
 
 def test_no_checkpoint(tmp_path):
     assert latest_checkpoint(tmp_path) is None
+
+
+# ---- damage: truncated files, broken LATEST -------------------------------------------------------
+
+
+def _two_checkpoints(tmp_path):
+    old = save_checkpoint(tmp_path, _tree(1), {"iteration": 1}, tag=1)
+    new = save_checkpoint(tmp_path, _tree(2), {"iteration": 2}, tag=2)
+    return old, new
+
+
+def _truncate(path, keep_bytes=20):
+    path.write_bytes(path.read_bytes()[:keep_bytes])
+
+
+@pytest.mark.parametrize("damaged", ["leaf_00003.npy", "manifest.json"])
+def test_damaged_latest_falls_back_to_the_older_checkpoint(tmp_path, damaged):
+    old, new = _two_checkpoints(tmp_path)
+    _truncate(new / damaged)
+    with pytest.raises(CheckpointError, match=rf"checkpoint .*ckpt-000000000002 is damaged: {damaged}"):
+        load_checkpoint(new, _tree(0))
+    with pytest.warns(UserWarning, match=rf"{damaged}.*falling back to the older intact checkpoint ckpt-000000000001"):
+        tree, meta, folder = load_latest(tmp_path, _tree(0))
+    assert folder == old and meta["iteration"] == 1
+    np.testing.assert_array_equal(tree["buffer"], np.asarray(_tree(1)["buffer"]))
+
+
+def test_every_checkpoint_damaged_is_a_clean_error(tmp_path):
+    old, new = _two_checkpoints(tmp_path)
+    _truncate(old / "leaf_00000.npy")
+    _truncate(new / "manifest.json")
+    with pytest.raises(CheckpointError, match="no intact checkpoint in .*ckpt-000000000002.*ckpt-000000000001"):
+        load_latest(tmp_path, _tree(0))
+    with pytest.raises(CheckpointError, match="no checkpoint in"):
+        load_latest(tmp_path / "empty", _tree(0))
+
+
+@pytest.mark.parametrize("content", [b"", b"\xff\xfe garbage", b"ckpt-999"])
+def test_empty_or_corrupt_latest_uses_the_newest_folder(tmp_path, content):
+    _, new = _two_checkpoints(tmp_path)
+    (tmp_path / "LATEST").write_bytes(content)
+    with pytest.warns(UserWarning, match="LATEST is empty or names no complete checkpoint"):
+        assert latest_checkpoint(tmp_path) == new
+    (tmp_path / "LATEST").unlink()  # a crash between the folder's rename and LATEST's: the folder counts
+    assert latest_checkpoint(tmp_path) == new
+
+
+def test_every_file_is_fsynced(tmp_path, monkeypatch):
+    import os
+
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(os.readlink(f"/proc/self/fd/{fd}")), real_fsync(fd)))
+    path = save_checkpoint(tmp_path, _tree(1), {}, tag=1)
+    names = {os.path.basename(p) for p in synced}
+    leaves = {f"leaf_{i:05d}.npy" for i in range(len(jax.tree.leaves(_tree(1))))}
+    assert leaves | {"manifest.json", f".LATEST.tmp", tmp_path.name} <= names, names
+    assert path.exists()

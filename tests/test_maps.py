@@ -33,12 +33,11 @@ from mapping_jax.maps import (
 from mapping_jax.maps.__main__ import main as cli_main
 from mapping_jax.types import EnvParams
 
-SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-XYZ_SAMPLES = SHARED_DATA / "xyz_samples"
-needs_samples = pytest.mark.skipif(
-    not (XYZ_SAMPLES / "109.xyz").is_file(),
-    reason=f"real point-cloud samples not found at {XYZ_SAMPLES} (the shared data folder next to the repo)",
-)
+# Small crops of the paper's point clouds (Mateus224/Mapping_Simulator, Env/xyz_env): 12 x 12 columns of
+# the integer clouds 109 and 110 at x = 105.., y = 85.. and x = 93.., y = 13.., and a 14 x 14 unit window of
+# the float cloud 92 (coordinates rounded to 4 decimals); each with an "x y z" header line.
+XYZ_SAMPLES = Path(__file__).resolve().parent / "data" / "xyz_samples"
+SAMPLE_ORIGINS = {"109": (105, 85), "110": (93, 13)}
 
 
 def asymmetric_map(shape=(6, 6), seed=0) -> np.ndarray:
@@ -56,26 +55,26 @@ def write_xyz(path: Path, points, header: str = "x y z") -> Path:
 # ---------------------------------------------------------------------------
 
 
-@needs_samples
 @pytest.mark.parametrize("name", ["109", "110"])
 def test_integer_xyz_sample_matches_shipped_map(name):
     heights = load_xyz(XYZ_SAMPLES / f"{name}.xyz")
+    points = np.loadtxt(XYZ_SAMPLES / f"{name}.xyz", skiprows=1)
     maps, ids, _ = shipped_maps()
-    shipped = maps[list(ids).index(int(name))]
-    # Coordinates run 1..119 x 1..120: the bounding box gives the shipped frame exactly.
-    assert heights.shape == shipped.shape == (119, 120)
-    # The cloud's lowest z (2) is voxel 0; the shipped maps keep source voxel units (z itself).
-    np.testing.assert_array_equal(heights + 2, shipped.astype(np.float64))
+    x0, y0 = SAMPLE_ORIGINS[name]
+    # Shipped map cell (i, j) is the column x = i + 1, y = j + 1 of the full cloud, in source voxels (z).
+    shipped = maps[list(ids).index(int(name))][x0 - 1 : x0 + 11, y0 - 1 : y0 + 11]
+    assert heights.shape == shipped.shape == (12, 12)
+    # The crop's lowest z is voxel 0; the shipped maps keep source voxel units (z itself).
+    np.testing.assert_array_equal(heights + points[:, 2].min(), shipped.astype(np.float64))
 
 
-@needs_samples
 def test_float_xyz_sample_is_voxelised_by_bounding_box():
     points = np.loadtxt(XYZ_SAMPLES / "92.xyz", skiprows=1)
     assert points[:, 2].min() < 0 and not np.all(points == np.round(points))
     heights = load_heights(XYZ_SAMPLES / "92.xyz")
     extent = points.max(axis=0) - points.min(axis=0)
     n_x, n_y, n_z = (int(np.floor(e)) + 1 for e in extent)
-    assert heights.shape == (n_x, n_y) == (109, 109)
+    assert heights.shape == (n_x, n_y) == (14, 14)
     assert heights.min() == 0 and heights.max() <= n_z - 1
     assert np.all(heights == np.round(heights))  # voxel indices
     # The deepest point's column is at voxel 0 (terrain = lowest voxel of each column).
@@ -83,8 +82,8 @@ def test_float_xyz_sample_is_voxelised_by_bounding_box():
     i = int(np.floor((lowest[0] - points[:, 0].min()) / (extent[0] / (n_x - 1)) + 0.5))
     j = int(np.floor((lowest[1] - points[:, 1].min()) / (extent[1] / (n_y - 1)) + 0.5))
     assert heights[i, j] == 0
-    coarse = load_xyz(XYZ_SAMPLES / "92.xyz", voxels=(40, 30, 12))
-    assert coarse.shape == (40, 30) and coarse.min() == 0 and coarse.max() <= 11
+    coarse = load_xyz(XYZ_SAMPLES / "92.xyz", voxels=(8, 6, 12))
+    assert coarse.shape == (8, 6) and coarse.min() == 0 and coarse.max() <= 11
 
 
 # ---------------------------------------------------------------------------
@@ -406,7 +405,6 @@ def test_load_bank_from_folder_in_sorted_order(tmp_path):
 # ---------------------------------------------------------------------------
 
 
-@needs_samples
 def test_cli_convert_folder_and_round_trip(tmp_path):
     out = tmp_path / "xyz_bank.npz"
     assert cli_main(["convert", str(XYZ_SAMPLES), "--shape", "27", "27", "24", "-o", str(out)]) == 0
@@ -420,7 +418,7 @@ def test_cli_convert_folder_and_round_trip(tmp_path):
     np.testing.assert_array_equal(load_bank(XYZ_SAMPLES, params).heights, stored)
 
 
-def test_cli_convert_default_and_generated(tmp_path):
+def test_cli_convert_default_and_generated(tmp_path, capsys):
     out = tmp_path / "default.npz"
     assert cli_main(["convert", "default", "--shape", "32", "32", "24", "-o", str(out)]) == 0
     with np.load(out) as archive:
@@ -430,12 +428,16 @@ def test_cli_convert_default_and_generated(tmp_path):
     with np.load(out) as archive:
         assert archive["height"].shape == (3, 16, 12)
         assert archive["height"].min() == 1 and archive["height"].max() == 8
-    with pytest.raises(SystemExit, match="levels"):
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exit_info:
         cli_main(["convert", "default", "--shape", "32", "32", "8", "-o", str(tmp_path / "x.npz")])
+    assert exit_info.value.code == 2 and capsys.readouterr().err.startswith("error: levels (3, 13) must satisfy")
     bad = tmp_path / "bad.xyz"
     bad.write_text("x y z\n1 2\n")
-    with pytest.raises(SystemExit, match="bad.xyz"):
+    with pytest.raises(SystemExit) as exit_info:
         cli_main(["convert", str(bad), "--shape", "8", "8", "24", "-o", str(tmp_path / "y.npz")])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == f"error: {bad}: line 2: expected 3 numbers 'x y z', got 2 field(s): '1 2'\n"
 
 
 def test_cli_preview_writes_png(tmp_path):

@@ -23,10 +23,16 @@ from pathlib import Path
 
 import numpy as np
 
+from mapping_jax.cli import exit_with_error
 from mapping_jax.types import EnvParams
 
 SPECIAL_INPUTS = ("default", "generated")
 ENV_DEFAULTS = EnvParams()
+
+
+def plural(count: int, noun: str) -> str:
+    """'1 map', '2 maps'."""
+    return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
 def _levels(args: argparse.Namespace, n_z: int) -> tuple[int, int]:
@@ -36,7 +42,7 @@ def _levels(args: argparse.Namespace, n_z: int) -> tuple[int, int]:
     else:
         lo, hi = max(0, args.altitude - args.sensor_range), args.altitude - 1
     if not 0 <= lo < hi <= n_z - 1:
-        raise SystemExit(f"error: levels ({lo}, {hi}) must satisfy 0 <= lo < hi <= Z - 1 = {n_z - 1}; pass --levels LO HI")
+        raise ValueError(f"levels ({lo}, {hi}) must satisfy 0 <= lo < hi <= Z - 1 = {n_z - 1}; pass --levels LO HI")
     return lo, hi
 
 
@@ -89,7 +95,7 @@ def convert(args: argparse.Namespace) -> None:
         names=np.asarray(names, dtype=str),
         levels=np.asarray(levels, np.int32),
     )
-    print(f"wrote {len(heights)} maps of {n_x} x {n_y} with heights {levels[0]}..{levels[1]} to {output}")
+    print(f"wrote {plural(len(heights), 'map')} of {n_x} x {n_y} with heights {levels[0]}..{levels[1]} to {output}")
 
 
 def preview(args: argparse.Namespace) -> None:
@@ -155,7 +161,7 @@ def preview(args: argparse.Namespace) -> None:
     output.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(output, dpi=args.dpi)
     plt.close(figure)
-    print(f"wrote a sheet of {len(heights)} maps to {output}")
+    print(f"wrote a sheet of {plural(len(heights), 'map')} to {output}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -202,11 +208,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.count < 1:
-        raise SystemExit("error: --count must be >= 1")
+        exit_with_error("--count must be >= 1")
     try:
         args.run(args)
     except ValueError as error:  # includes MapFormatError: name the file and the problem, no traceback
-        raise SystemExit(f"error: {error}") from None
+        exit_with_error(error)
     return 0
 
 
