@@ -32,7 +32,6 @@ import argparse
 import dataclasses
 import json
 import math
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -51,7 +50,7 @@ from agents.train import (
     make_train,
     summarize_chunk,
 )
-from mapping_jax.cli import exit_with_error
+from mapping_jax.cli import exit_with_error, plain_warnings
 
 METRICS_FILE = "metrics.jsonl"
 EVAL_FILE = "eval.jsonl"
@@ -288,6 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
+    plain_warnings()
     if args.minutes is not None and not args.minutes > 0:
         exit_with_error(f"--minutes must be a positive number of minutes, got {args.minutes}")
     try:

@@ -460,3 +460,39 @@ def test_bank_validation_names_the_problem():
         MapBank(heights=good.heights.at[0, 0, 0].set(14)).validate(params)
     with pytest.raises(ValueError, match="integers"):
         MapBank(heights=good.heights.astype(jnp.float32)).validate(params)
+
+
+# ---------------------------------------------------------------------------
+# Degenerate input: refused unless forced
+# ---------------------------------------------------------------------------
+
+
+def test_sparse_point_cloud_is_refused_unless_forced(tmp_path, capsys):
+    two_points = write_xyz(tmp_path / "two.xyz", [(0, 0, 0), (31, 31, 5)])
+    with pytest.raises(MapFormatError, match=r"two.xyz: 2 point\(s\) leave 100% of the 32 x 32 columns empty"):
+        load_heights(two_points)
+    heights = load_heights(two_points, force=True)
+    assert heights.shape == (32, 32) and set(np.unique(heights)) == {0.0, 5.0}
+    # Coarser voxels are the other way out: 2 x 2 columns, 2 of them empty (50%, at the limit).
+    assert load_xyz(two_points, voxels=(2, 2, 6)).shape == (2, 2)
+    out = tmp_path / "out.npz"
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        cli_main(["convert", str(two_points), "--shape", "8", "8", "24", "-o", str(out)])
+    assert "--force" in capsys.readouterr().err
+    assert cli_main(["convert", str(two_points), "--shape", "8", "8", "24", "-o", str(out), "--force"]) == 0
+    assert "wrote 1 map of 8 x 8" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("channels", [3, 4])
+def test_image_shaped_array_is_refused_unless_forced(tmp_path, channels):
+    path = tmp_path / "rgb.npy"
+    np.save(path, np.random.default_rng(0).integers(0, 255, (20, 24, channels)).astype(np.uint8))
+    with pytest.raises(MapFormatError, match=rf"shape \(20, 24, {channels}\) looks like a colour image"):
+        load_heights(path)
+    assert load_heights(path, force=True).shape == (20, 24, channels)
+    with pytest.raises(MapFormatError, match="looks like a colour image"):
+        load_bank(path, EnvParams.small())
+    assert load_bank(path, EnvParams.small(), force=True).size == 20
+    np.save(path, np.random.default_rng(0).integers(0, 255, (3, 24, 24)))  # a real stack of 3 maps
+    assert load_heights(path).shape == (3, 24, 24)

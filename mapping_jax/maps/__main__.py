@@ -75,7 +75,7 @@ def convert(args: argparse.Namespace) -> None:
             raw = [(f"{i}.xyz", h) for i, h in zip(ids, native)]
         else:
             voxels = tuple(args.voxels) if args.voxels else None
-            raw = load_maps(args.input, voxels=voxels, missing=args.missing)
+            raw = load_maps(args.input, voxels=voxels, missing=args.missing, force=args.force)
             ids = np.arange(len(raw))
         prepared = []
         for name, h in raw:
@@ -124,7 +124,8 @@ def preview(args: argparse.Namespace) -> None:
         else:
             from mapping_jax.maps.loaders import map_files
 
-            bank = load_bank(args.input, params, levels=levels, voxels=tuple(args.voxels) if args.voxels else None)
+            bank = load_bank(args.input, params, levels=levels, voxels=tuple(args.voxels) if args.voxels else None,
+                             force=args.force)
             names = [p.name for p in map_files(args.input)]
             names = names if len(names) == bank.size else [f"#{n}" for n in range(bank.size)]  # stacks: one file, many maps
         shown = np.arange(min(args.count, bank.size))
@@ -179,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
                          help="voxel counts for .xyz clouds (default: one per unit of the bounding box)")
         sub.add_argument("--count", type=int, default=16, help="maps to generate / show (default 16)")
         sub.add_argument("--seed", type=int, default=0, help="seed for generated maps and litter (default 0)")
+        sub.add_argument("--force", action="store_true",
+                         help="accept degenerate input: clouds with mostly empty columns, (H, W, 3) arrays")
 
     to_npz = commands.add_parser("convert", help="resize and quantise maps into an .npz bank", description=convert.__doc__)
     add_common(to_npz)

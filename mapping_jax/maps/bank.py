@@ -268,7 +268,7 @@ def load_bank(path: str | Path, params, levels: tuple[int, int] | None = None, a
     """Maps from a file or a folder (its map files in sorted name order) as a bank.
 
     Every map is resized to params' X x Y (area average) and quantised to
-    `levels` (default `params.height_range`). `load_options` (e.g. `voxels`,
+    `levels` (default `params.height_range`). `load_options` (e.g. `voxels`, `force`,
     `missing`) go to `mapping_jax.maps.loaders.load_heights`. ids are load positions.
     """
     from mapping_jax.maps.loaders import MapFormatError, load_maps

@@ -27,6 +27,12 @@ Formats (chosen by file suffix, see `load_heights`):
 Holes are filled with the value of the nearest valid cell (Euclidean distance
 in cells; ties broken by row-major order). Bad input raises `MapFormatError`, a
 `ValueError` whose message names the file and the problem.
+
+Degenerate input that would load but make a meaningless map is refused unless
+`force=True`: a point cloud whose columns are more than half empty (the map
+would be mostly hole filling, e.g. a few points over a large box; choose
+coarser `voxels`), and a 3D array of shape (H, W, 3) or (H, W, 4), which is a
+colour image's layout rather than a stack (N, H, W) of maps.
 """
 
 from __future__ import annotations
@@ -42,6 +48,8 @@ POINT_CLOUD_SUFFIXES = (".xyz",)
 SUPPORTED_SUFFIXES = POINT_CLOUD_SUFFIXES + ARRAY_SUFFIXES + IMAGE_SUFFIXES
 
 MAX_VOXELS_PER_AXIS = 8192  # guards against voxelising metre-scale clouds at 1 voxel per unit
+MAX_HOLE_FRACTION = 0.5  # a cloud with more empty columns than this is mostly invented by hole filling
+FORCE_HINT = "pass force=True (command line: --force) to use it anyway"
 
 
 class MapFormatError(ValueError):
@@ -165,6 +173,7 @@ def points_to_heights(
     points: np.ndarray,
     voxels: tuple[int, int, int] | None = None,
     source: str | Path = "<points>",
+    force: bool = False,
 ) -> np.ndarray:
     """Voxelise an (n, 3) point cloud by its bounding box and extract the surface.
 
@@ -173,6 +182,7 @@ def points_to_heights(
       voxels: (n_x, n_y, n_z) voxel counts. Default: one voxel per unit of
         extent plus one on each axis, i.e. the identity for integer clouds.
       source: name used in error messages.
+      force: accept a cloud whose columns are more than half empty.
     Returns:
       (n_x, n_y) float64 surface height in voxels (0 = lowest voxel), holes filled.
     """
@@ -208,6 +218,13 @@ def points_to_heights(
     np.minimum.at(column_min, (ix, iy), iz)
     np.maximum.at(column_max, (ix, iy), iz)
     occupied = column_max >= 0
+    holes = 1.0 - occupied.mean()
+    if holes > MAX_HOLE_FRACTION and not force:
+        raise MapFormatError(
+            source,
+            f"{len(points)} point(s) leave {holes:.0%} of the {n_x} x {n_y} columns empty, so the map would be mostly "
+            f"hole filling; pass coarser voxels=(n_x, n_y, n_z) (command line: --voxels), or {FORCE_HINT}",
+        )
     floors = column_min[occupied]
     solid_from_common_floor = floors.min() == floors.max()
     surface = np.where(occupied, column_max if solid_from_common_floor else column_min, 0).astype(np.float64)
@@ -215,9 +232,10 @@ def points_to_heights(
     return check_height_map(heights, source)
 
 
-def load_xyz(path: str | Path, voxels: tuple[int, int, int] | None = None, header: bool = True) -> np.ndarray:
+def load_xyz(path: str | Path, voxels: tuple[int, int, int] | None = None, header: bool = True,
+             force: bool = False) -> np.ndarray:
     """Load an `.xyz` point cloud as an (n_x, n_y) float64 height map in voxels (see module doc)."""
-    return points_to_heights(read_xyz_points(path, header=header), voxels=voxels, source=path)
+    return points_to_heights(read_xyz_points(path, header=header), voxels=voxels, source=path, force=force)
 
 
 # ---------------------------------------------------------------------------
@@ -276,12 +294,13 @@ def _fill_and_check(array: np.ndarray, missing: float | None, source: str) -> np
     return check_height_map(array, source)
 
 
-def load_array(path: str | Path, missing: float | None = None) -> np.ndarray:
+def load_array(path: str | Path, missing: float | None = None, force: bool = False) -> np.ndarray:
     """Load a `.npy` or `.npz` map: (H, W) or a stack (N, H, W), float64, holes filled.
 
     Args:
       path: the file. In an `.npz`, the key `height` is used, else its single array.
       missing: value that marks a hole; default None, or the `.npz`'s scalar `missing` entry.
+      force: read an (H, W, 3) or (H, W, 4) array as H maps of W x 3 (or 4) cells.
     """
     path = Path(path)
     try:
@@ -307,6 +326,13 @@ def load_array(path: str | Path, missing: float | None = None) -> np.ndarray:
     if array.ndim == 3:
         if array.shape[0] == 0:
             raise MapFormatError(path, "the stack holds no maps (shape (0, ...))")
+        if array.shape[2] in (3, 4) and min(array.shape[:2]) > array.shape[2] and not force:
+            raise MapFormatError(
+                path,
+                f"an array of shape {array.shape} looks like a colour image (H x W pixels, {array.shape[2]} channels), "
+                f"not a stack (N, H, W) of {array.shape[0]} maps of {array.shape[1]} x {array.shape[2]}; store one 2D "
+                f"height map, or {FORCE_HINT}",
+            )
         return np.stack([_fill_and_check(m, missing, f"{path}[{n}]") for n, m in enumerate(array)])
     raise MapFormatError(path, f"expected a 2D map or a 3D stack (N, H, W), got an array of shape {array.shape}")
 
@@ -321,6 +347,7 @@ def load_heights(
     *,
     voxels: tuple[int, int, int] | None = None,
     missing: float | None = None,
+    force: bool = False,
 ) -> np.ndarray:
     """Load one map file by suffix: (H, W) float64, or (N, H, W) for an array stack.
 
@@ -328,6 +355,7 @@ def load_heights(
       path: an `.xyz`, `.npy`, `.npz` or image file.
       voxels: (n_x, n_y, n_z) for point clouds (see `points_to_heights`).
       missing: hole marker for arrays (see `load_array`).
+      force: accept degenerate input (see the module docstring).
     """
     path = Path(path)
     if not path.is_file():
@@ -336,9 +364,9 @@ def load_heights(
         raise MapFormatError(path, "empty file")
     suffix = path.suffix.lower()
     if suffix in POINT_CLOUD_SUFFIXES:
-        return load_xyz(path, voxels=voxels)
+        return load_xyz(path, voxels=voxels, force=force)
     if suffix in ARRAY_SUFFIXES:
-        return load_array(path, missing=missing)
+        return load_array(path, missing=missing, force=force)
     if suffix in IMAGE_SUFFIXES:
         return load_image(path)
     raise MapFormatError(path, f"unknown map format {suffix!r}; supported: {', '.join(SUPPORTED_SUFFIXES)}")
