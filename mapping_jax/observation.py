@@ -41,7 +41,9 @@ def observe(state: EnvState, params: EnvParams) -> chex.Array:
     # Belief and entropy from t = exp(-|l|): b = 1 / (1 + exp(-l)), h(b) = log(1 + t) + |l| t / (1 + t).
     t = jnp.exp(-jnp.abs(logodds))
     belief = jnp.sign(logodds) * (1.0 - t) / (1.0 + t)  # 2b - 1 = tanh(l / 2)
-    entropy = jnp.where(interior, 2.0 * (jnp.log1p(t) + jnp.abs(logodds) * t / (1.0 + t)) / math.log(2.0) - 1.0, 0.0)
+    # float32 round-off can put h / log 2 a hair above 1 near l = 0: clip, so obs stays in the declared [-1, 1]
+    scaled_entropy = jnp.minimum(2.0 * (jnp.log1p(t) + jnp.abs(logodds) * t / (1.0 + t)) / math.log(2.0) - 1.0, 1.0)
+    entropy = jnp.where(interior, scaled_entropy, 0.0)
 
     # dx, dy: offset of every padded cell from the agent's padded cell (x + 1, y + 1).
     dx = jnp.arange(size_x + 2)[:, None] - (state.position[0] + 1)

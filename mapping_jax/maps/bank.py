@@ -106,8 +106,11 @@ class MapBank:
     augment: bool = struct.field(pytree_node=False, default=True)
 
     def __post_init__(self) -> None:
-        if self.ids is None:
-            object.__setattr__(self, "ids", jnp.arange(self.heights.shape[0], dtype=jnp.int32))
+        if self.ids is None:  # built by a user (a pytree rebuilt by JAX always has its ids)
+            shape = tuple(getattr(self.heights, "shape", ()))
+            if len(shape) != 3:
+                raise ValueError(f"map bank heights must be an array of shape (N, X, Y), got shape {shape}")
+            object.__setattr__(self, "ids", jnp.arange(shape[0], dtype=jnp.int32))
 
     @property
     def size(self) -> int:
