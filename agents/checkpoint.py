@@ -128,11 +128,8 @@ def latest_checkpoint(directory: str | Path) -> Path | None:
     return folders[0] if folders else None
 
 
-def read_meta(path: str | Path) -> dict[str, Any]:
-    return _read_manifest(Path(path))["meta"]
-
-
 def _read_manifest(path: Path) -> dict[str, Any]:
+    """The parsed manifest of checkpoint folder `path`; CheckpointError naming it if damaged."""
     try:
         manifest = json.loads((path / MANIFEST).read_text())
         if not isinstance(manifest.get("leaves"), list) or not isinstance(manifest.get("meta"), dict):

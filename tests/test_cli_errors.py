@@ -9,8 +9,10 @@ import math
 import numpy as np
 import pytest
 
+from agents import runs
 from agents.checkpoint import save_checkpoint
-from agents.config import get_config
+from agents.evaluation import evaluate
+from agents.presets import get_config
 from experiments import evaluate as ev
 from experiments import train as tr
 
@@ -39,8 +41,10 @@ EVAL = ["--agent", "random", "--preset", "small", "--no-progress"]
         (["--steps", "-5"], "--steps must be >= 1, got -5"),
         (["--chunk", "0"], "--chunk must be >= 1, got 0"),
         (["--episodes", "2", "--episode-view", "99"], "--episode-view must be an episode in 0..1, got 99"),
-        (["--set", "nonsense=3"], "--set 'nonsense=3': expected FIELD=VALUE"),
-        (["--set", "fan_deg=720"], "invalid EnvParams: fan_deg must be a number in (0, 180) degrees, got 720"),
+        (["--set", "nonsense"], "--set: --set expects key=value, got 'nonsense'"),
+        (["--set", "nonsense=3"], "--set: unknown EnvParams field 'nonsense'; known: "),
+        (["--set", "n_beams=3.5"], "--set: n_beams expects an integer, got '3.5'"),
+        (["--set", "fan_deg=720"], "--set: invalid EnvParams: fan_deg must be a number in (0, 180) degrees, got 720"),
     ],
 )
 def test_evaluate_cli_errors(tmp_path, capsys, extra, message):
@@ -71,7 +75,7 @@ def test_evaluate_cli_maps_out_of_range(tmp_path, capsys):
     bad = MapBank(jnp.full((1, 8, 8), 15, jnp.int32).at[0, 0, 0].set(22))
     params = EnvParams.small(grid_shape=(8, 8, 24), n_beams=3, litter_count=5)
     with pytest.raises(ValueError, match=r"map heights span 15\.\.22 but must lie in 0\.\.13"):
-        ev.evaluate(random_policy(), params, bad, episodes=1, steps=2)
+        evaluate(random_policy(), params, bad, episodes=1, steps=2)
 
 
 # ---- experiments.train ---------------------------------------------------------------------------
@@ -80,11 +84,11 @@ def test_evaluate_cli_maps_out_of_range(tmp_path, capsys):
 def _fake_run(out, checkpoints: int = 2):
     """A run directory as training leaves it: config, 3 metric lines, `checkpoints` checkpoint folders."""
     out.mkdir(parents=True)
-    (out / tr.CONFIG_FILE).write_text(get_config("tiny").to_json())
+    (out / runs.CONFIG_FILE).write_text(get_config("tiny").to_json())
     lines = [json.dumps({"env_steps": 200 * (n + 1), "litter_found": float(n)}) + "\n" for n in range(3)]
-    (out / tr.METRICS_FILE).write_text("".join(lines))
+    (out / runs.METRICS_FILE).write_text("".join(lines))
     for tag in range(1, checkpoints + 1):
-        save_checkpoint(out / tr.CHECKPOINT_DIR, {"x": np.zeros(3)}, {"metrics_lines": tag}, tag=tag)
+        save_checkpoint(out / runs.CHECKPOINT_DIR, {"x": np.zeros(3)}, {"metrics_lines": tag}, tag=tag)
     return "".join(lines)
 
 
@@ -105,7 +109,7 @@ def test_train_resume_before_the_first_checkpoint(tmp_path, capsys):
 def test_train_empty_or_corrupt_latest_still_resumes(tmp_path, latest):
     out = tmp_path / "run"
     _fake_run(out)
-    (out / tr.CHECKPOINT_DIR / "LATEST").write_bytes(latest)
+    (out / runs.CHECKPOINT_DIR / "LATEST").write_bytes(latest)
     args = tr.build_parser().parse_args(["--out", str(out), "--resume", "--config", "tiny"])
     with pytest.warns(UserWarning, match="LATEST is empty or names no complete checkpoint; using the newest folder"):
         config, resuming = tr.resolve_config(args)
@@ -115,12 +119,12 @@ def test_train_empty_or_corrupt_latest_still_resumes(tmp_path, latest):
 def test_train_every_checkpoint_damaged_leaves_the_run_untouched(tmp_path, capsys):
     out = tmp_path / "run"
     history = _fake_run(out)
-    for folder in (out / tr.CHECKPOINT_DIR).glob("ckpt-*"):
+    for folder in (out / runs.CHECKPOINT_DIR).glob("ckpt-*"):
         (folder / "manifest.json").write_text('{"leaves": [')  # truncated
     message = _fails(tr.main, ["--out", str(out), "--resume", "--no-progress", "--no-eval"], capsys)
-    assert message.startswith(f"no intact checkpoint in {out / tr.CHECKPOINT_DIR}: checkpoint ")
+    assert message.startswith(f"no intact checkpoint in {out / runs.CHECKPOINT_DIR}: checkpoint ")
     assert "manifest.json" in message and message.endswith("the run's files were left untouched")
-    assert (out / tr.METRICS_FILE).read_text() == history
+    assert (out / runs.METRICS_FILE).read_text() == history
 
 
 @pytest.mark.parametrize("minutes", ["-1", "0", "nan"])
@@ -136,7 +140,7 @@ def test_train_usage_names_the_module(capsys):
 
 def test_metrics_lines_are_strict_json(tmp_path):
     path = tmp_path / "metrics.jsonl"
-    tr._append_json(path, {"env_steps": 1, "litter_found": math.nan, "loss": math.inf, "nested": {"q": math.nan}})
+    runs._append_json(path, {"env_steps": 1, "litter_found": math.nan, "loss": math.inf, "nested": {"q": math.nan}})
     line = path.read_text()
     assert "NaN" not in line and "Infinity" not in line
     assert json.loads(line) == {"env_steps": 1, "litter_found": None, "loss": None, "nested": {"q": None}}
@@ -145,13 +149,13 @@ def test_metrics_lines_are_strict_json(tmp_path):
 def test_training_curve_has_no_empty_panel(tmp_path):
     import matplotlib.image
 
-    (tmp_path / tr.METRICS_FILE).write_text(
+    (tmp_path / runs.METRICS_FILE).write_text(
         "".join(json.dumps({"env_steps": 100 * n, "litter_found": None if n % 2 else float(n), "loss": 1.0 / (n + 1)})
                 + "\n" for n in range(8)))
-    tr.plot_curves(tmp_path)  # no eval.jsonl: two panels, not three
-    width_two = matplotlib.image.imread(tmp_path / tr.PLOT_FILE).shape[1]
-    (tmp_path / tr.EVAL_FILE).write_text(json.dumps(
+    runs.plot_run(tmp_path, "litter_found")  # no eval.jsonl: two panels, not three
+    width_two = matplotlib.image.imread(tmp_path / runs.PLOT_FILE).shape[1]
+    (tmp_path / runs.EVAL_FILE).write_text(json.dumps(
         {"env_steps": 400, "end": {"mean": 3.0, "std": 1.0}, "after_50": {"mean": 1.0, "std": 0.5}}) + "\n")
-    tr.plot_curves(tmp_path)
-    width_three = matplotlib.image.imread(tmp_path / tr.PLOT_FILE).shape[1]
+    runs.plot_run(tmp_path, "litter_found")
+    width_three = matplotlib.image.imread(tmp_path / runs.PLOT_FILE).shape[1]
     assert width_two * 3 == width_three * 2
