@@ -116,6 +116,7 @@ class EnvConfig(_Part):
     max_steps: Optional[int] = None  # episode length; None = the preset's (400 large, 800 small; 100 coverage)
     collision_free: bool = True  # forbid illegal actions, store them as terminal r = -1 (Figure 9)
     train_start: Literal["random", "centre"] = "random"
+    generated_maps: int = 0  # mapping: maps of the learned generator added to the real training maps (maps.mixed_split)
     belief_dtype: Literal["int8", "float16"] = "int8"  # mapping: stored log-odds, clipped to +-belief_clip
     belief_clip: float = 20.0
     layout: str = "random"  # coverage: a layout of `mapping_jax.gridworld.LAYOUTS` or "random"
@@ -126,6 +127,7 @@ class EnvConfig(_Part):
             (self.reward_h > 0, f"reward_h must be > 0 (inf = no entropy reward), got {self.reward_h}"),
             (self.max_steps is None or self.max_steps >= 1, f"max_steps must be >= 1 (None = preset), got {self.max_steps}"),
             (self.belief_clip > 0, f"belief_clip must be > 0, got {self.belief_clip}"),
+            (self.generated_maps >= 0, f"generated_maps must be >= 0, got {self.generated_maps}"),
         ]
 
     def params(self) -> EnvParams:
@@ -393,7 +395,7 @@ LEGACY_FIELDS: dict[str, tuple[str, str]] = {
     "env_preset": ("env", "preset"), "reward_l": ("env", "reward_l"), "reward_h": ("env", "reward_h"),
     "max_steps": ("env", "max_steps"), "collision_free": ("env", "collision_free"),
     "train_start": ("env", "train_start"), "belief_dtype": ("env", "belief_dtype"),
-    "belief_clip": ("env", "belief_clip"),
+    "belief_clip": ("env", "belief_clip"), "generated_maps": ("env", "generated_maps"),
     "algorithm": ("network", "algorithm"), "torso": ("network", "torso"), "dueling": ("network", "dueling"),
     "view": ("network", "view"), "stagger_starts": ("schedule", "stagger_starts"),
     "num_atoms": ("network", "num_atoms"), "v_min": ("network", "v_min"), "v_max": ("network", "v_max"),

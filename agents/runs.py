@@ -63,12 +63,13 @@ class GreedyQ:
 
 
 def training_maps(config: TrainConfig):
-    """(train bank, validation bank) of the mapping env (the shipped split); (None, None) for the gridworld."""
+    """(train bank, validation bank) of the mapping env: the shipped split, plus `env.generated_maps` maps
+    of the learned generator in the train bank (`mapping_jax.maps.mixed_split`); (None, None) for the gridworld."""
     if config.env.kind != "mapping":
         return None, None
-    from mapping_jax.maps import shipped_split
+    from mapping_jax.maps import mixed_split
 
-    return shipped_split(config.env.params())
+    return mixed_split(config.env.params(), config.env.generated_maps)
 
 
 def load_config(run_dir: Path) -> TrainConfig:

@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mapping_jax.cli import exit_with_error
+
 STEPS = (25, 50, 100, 200, 350, 400)
 
 # The study budget: 600k env steps with the cpu preset's schedule scaled to it.
@@ -128,7 +130,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--report", action="store_true", help="only evaluate finished runs and print the table")
     args = parser.parse_args(argv)
     if args.jobs < 1:
-        sys.exit(f"error: --jobs must be >= 1, got {args.jobs}")
+        exit_with_error(f"--jobs must be >= 1, got {args.jobs}")
     out = Path(args.out)
     if not args.report:
         train_all(out, args.variants, args.seeds, args.jobs)
