@@ -82,11 +82,17 @@ class _ObsState:
 
 
 def mapping_env(config: EnvConfig, maps: Any) -> LearnerEnv:
-    """`mapping_jax.env` on `maps` (`sample(key)` for resets, `get(map_id, aug)` to rebuild stored states)."""
+    """`mapping_jax.env` on `maps` (`sample(key)` for resets, `get(map_id, aug)` to rebuild stored states).
+
+    Concrete maps are checked against the env here (`validate_source`): a
+    ValueError names heights out of the range or a wrong grid.
+    """
     from mapping_jax.env import legal_action_mask, reset, step_auto_reset
+    from mapping_jax.maps.bank import validate_source
     from mapping_jax.observation import observe
 
     params = config.params()
+    validate_source(maps, params)
     scale = 127.0 / config.belief_clip
     int8 = config.belief_dtype == "int8"
 

@@ -47,6 +47,7 @@ import numpy as np
 from agents.policies import LAWN_MOWER_START, Policy, q_policy, with_breaker
 from mapping_jax import env
 from mapping_jax.litter import place_litter
+from mapping_jax.maps import validate_source
 from mapping_jax.observation import observe
 from mapping_jax.types import EnvParams
 
@@ -267,8 +268,7 @@ def evaluate(
     if steps < 1 or episodes < 1:
         raise ValueError(f"need steps >= 1 and episodes >= 1, got steps={steps}, episodes={episodes}")
     params = evaluation_params(params, steps)
-    if tuple(maps.heights.shape[1:]) != params.grid_shape[:2]:
-        raise ValueError(f"maps are {tuple(maps.heights.shape[1:])}, the env grid is {params.grid_shape[:2]}")
+    validate_source(maps, params)  # grid and height range: a ValueError naming the problem
     xy = start_xy(policy.start if start is None else start, params)
     snapshot_steps = tuple(int(s) for s in (default_snapshot_steps(steps) if snapshot_steps is None else snapshot_steps))
     if any(not 0 <= s <= steps for s in snapshot_steps):
@@ -338,6 +338,7 @@ def record_episode(
     """
     steps = params.max_steps if steps is None else int(steps)
     params = evaluation_params(params, steps)
+    validate_source(maps, params)
     xy = start_xy(policy.start if start is None else start, params)
     static_init, dynamic_init = partition(policy.init)
     rollout = _setup(dynamic_init, maps, jnp.int32(seed), jnp.array([episode], jnp.int32),

@@ -88,14 +88,17 @@ def plot_litter_overlay(curves: Mapping[str, np.ndarray], path: str | Path, tota
 
 def plot_training_curve(metrics: Sequence[Mapping], evals: Sequence[Mapping], path: str | Path,
                         episode_metric: str = "litter_found") -> Path:
-    """Three panels against env steps: a training-episode metric, the loss, validation litter found.
+    """Panels against env steps: a training-episode metric and the loss (if `metrics`), validation
+    litter found (if `evals`); no empty panel for missing data.
 
-    metrics: the run's metrics.jsonl records; evals: its eval.jsonl records.
+    metrics: the run's metrics.jsonl records (null values allowed); evals: its eval.jsonl records.
     """
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    n_panels = max(1, (2 if metrics else 0) + (1 if evals else 0))
+    fig, axes = plt.subplots(1, n_panels, figsize=(5 * n_panels, 4), squeeze=False)
+    axes = list(axes[0])
     if metrics:
         steps = np.array([m["env_steps"] for m in metrics])
-        values = np.array([m[episode_metric] for m in metrics], dtype=float)
+        values = np.array([m[episode_metric] for m in metrics], dtype=float)  # null -> NaN
         ok = np.isfinite(values)
         axes[0].plot(steps[ok], values[ok], ".", ms=3, alpha=0.5, label="per chunk")
         if ok.sum() >= 5:
@@ -111,13 +114,13 @@ def plot_training_curve(metrics: Sequence[Mapping], evals: Sequence[Mapping], pa
         axes[1].set_xlabel("env steps")
     if evals:
         steps = np.array([e["env_steps"] for e in evals], dtype=float)  # floats: scientific tick labels
-        axes[2].errorbar(steps, [e["end"]["mean"] for e in evals], yerr=[e["end"]["std"] for e in evals],
-                         fmt="o-", label="at end")
-        axes[2].errorbar(steps, [e["after_50"]["mean"] for e in evals], yerr=[e["after_50"]["std"] for e in evals],
-                         fmt="s-", label="after 50 steps")
-        axes[2].set_title("validation maps: litter found (greedy + breaker)")
-        axes[2].set_xlabel("env steps")
-        axes[2].legend()
+        axes[-1].errorbar(steps, [e["end"]["mean"] for e in evals], yerr=[e["end"]["std"] for e in evals],
+                          fmt="o-", label="at end")
+        axes[-1].errorbar(steps, [e["after_50"]["mean"] for e in evals], yerr=[e["after_50"]["std"] for e in evals],
+                          fmt="s-", label="after 50 steps")
+        axes[-1].set_title("validation maps: litter found (greedy + breaker)")
+        axes[-1].set_xlabel("env steps")
+        axes[-1].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

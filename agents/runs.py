@@ -11,9 +11,12 @@ A run directory holds:
   checkpoints/ckpt-*/    the whole TrainState (params, target, Adam, replay, env states, key)
   policy/ckpt-*/         the online network only, for `policy_from_run`
 
-Resuming restores the state of the last checkpoint and truncates the metric
+Resuming restores the state of the last checkpoint (if it is damaged, the
+older intact one kept beside it, with a warning) and truncates the metric
 files to what they were at that checkpoint, so the resumed run continues
-exactly as an uninterrupted one. Training maps (mapping env): the training
+exactly as an uninterrupted one; if no checkpoint is intact, `train` raises
+`CheckpointError` before touching any file of the run. metrics.jsonl is strict
+JSON: `null` where a chunk ended no episode (NaN) or made no update. Training maps (mapping env): the training
 split of the shipped real maps; validation: the 40 held-out maps with the
 protocol of `agents.evaluation` (centre start, collisions forbidden,
 oscillation breaker). The coverage gridworld trains without validation.
@@ -22,6 +25,7 @@ oscillation breaker). The coverage gridworld trains without validation.
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -29,7 +33,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from agents.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from agents.checkpoint import CheckpointError, latest_checkpoint, load_latest, save_checkpoint
 from agents.config import TrainConfig
 from agents.envs import make_env
 from agents.learner import make_train, summarize_chunk
@@ -79,17 +83,21 @@ def load_config(run_dir: Path) -> TrainConfig:
 
 
 def load_run(run_dir) -> tuple[TrainConfig, QNetwork, Variables]:
-    """(config, network, online variables) of the latest policy saved in a run directory."""
+    """(config, network, online variables) of the latest intact policy saved in a run directory.
+
+    A damaged latest policy checkpoint falls back to an older intact one with a
+    warning (`agents.checkpoint.load_latest`); FileNotFoundError if there is none.
+    """
     run_dir = Path(run_dir)
     config = load_config(run_dir)
     env = make_env(config.env, maps=_shape_only_maps(config))
     network = make_network(config.network, env.num_actions)
-    path = latest_checkpoint(run_dir / POLICY_DIR)
-    if path is None:
-        raise FileNotFoundError(f"{run_dir} has no saved policy yet (no complete {POLICY_DIR}/ checkpoint)")
     obs = jnp.zeros((1,) + tuple(env.obs_shape), jnp.float32)
     template = dict(jax.eval_shape(network.init, jax.random.PRNGKey(0), obs))
-    variables, _ = load_checkpoint(path, template)
+    try:
+        variables, _, _ = load_latest(run_dir / POLICY_DIR, template)
+    except CheckpointError as error:
+        raise FileNotFoundError(f"{run_dir} has no intact saved policy ({error})") from None
     return config, network, jax.tree.map(jnp.asarray, variables)
 
 
@@ -133,9 +141,18 @@ def _count_lines(path: Path) -> int:
     return len(path.read_text().splitlines()) if path.exists() else 0
 
 
+def _json_safe(value: Any) -> Any:
+    """NaN and inf (no episode ended in a chunk, no update yet) become None: strict JSON has no NaN."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    return value
+
+
 def _append_json(path: Path, record: dict[str, Any]) -> None:
     with open(path, "a") as f:
-        f.write(json.dumps(record) + "\n")
+        f.write(json.dumps(_json_safe(record), allow_nan=False) + "\n")
 
 
 def _read_jsonl(path: Path) -> list[dict[str, Any]]:
@@ -157,25 +174,25 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
     from agents.evaluation import validate
 
     schedule = config.schedule
-    out.mkdir(parents=True, exist_ok=True)
-    (out / CONFIG_FILE).write_text(config.to_json())
     train_maps, val_maps = training_maps(config)
     fns = make_train(config, make_env(config.env, train_maps))
     apply_fn = GreedyQ(fns.network)
     evaluate = evaluate and val_maps is not None
     episode_metric = fns.env.episode_metrics[0]
 
-    state = fns.init(jax.random.PRNGKey(config.seed))
-    if resuming:
-        path = latest_checkpoint(out / CHECKPOINT_DIR)
-        host_state, meta = load_checkpoint(path, state)
+    key = jax.random.PRNGKey(config.seed)
+    if resuming:  # the state's structure is enough to load into (no need to build a fresh one)
+        host_state, meta, path = load_latest(out / CHECKPOINT_DIR, jax.eval_shape(fns.init, key))
         state = jax.device_put(host_state)
         _truncate_lines(out / METRICS_FILE, meta["metrics_lines"])
         _truncate_lines(out / EVAL_FILE, meta["eval_lines"])
         print(f"resumed from {path} at env step {meta['env_steps']}", flush=True)
     else:
+        state = fns.init(key)
+        out.mkdir(parents=True, exist_ok=True)
         for name in (METRICS_FILE, EVAL_FILE):
             (out / name).unlink(missing_ok=True)
+    (out / CONFIG_FILE).write_text(config.to_json())  # only now: a failed resume leaves every file as it was
 
     def checkpoint(state) -> None:
         iteration = int(jax.device_get(state.iteration))
@@ -198,10 +215,11 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
                disable=not progress, dynamic_ncols=True, desc=config.name)
     last_saved = chunks_done
     every = schedule.eval_every_env_steps
+    last_value = "-"  # the episode metric of the last chunk in which episodes ended (most chunks end none)
     try:
         while chunks_done < schedule.num_chunks:
             if deadline is not None and time.time() > deadline:
-                print(f"time budget of {minutes} min reached", flush=True)
+                bar.write(f"time budget of {minutes} min reached")
                 break
             t0 = time.time()
             state, metrics = fns.chunk(state)
@@ -214,8 +232,10 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
                           updates_per_s=summary["updates_in_chunk"] / elapsed, **summary)
             _append_json(out / METRICS_FILE, record)
             bar.update(schedule.env_steps_per_chunk)
+            if math.isfinite(summary[episode_metric]):
+                last_value = f"{summary[episode_metric]:.2f}"
             bar.set_postfix(sps=f"{record['env_steps_per_s']:.0f}", ups=f"{record['updates_per_s']:.1f}",
-                            **{episode_metric: f"{summary[episode_metric]:.2f}"}, eps=f"{summary['epsilon']:.2f}",
+                            **{episode_metric: last_value}, eps=f"{summary['epsilon']:.2f}",
                             loss=f"{summary['loss']:.3f}")
             previous = env_steps - schedule.env_steps_per_chunk
             if evaluate and every is not None and env_steps // every > previous // every:

@@ -9,7 +9,8 @@ optionally +breaker) or trained run directories; `--maps` the evaluation
 bank (validation, train, all, or a map file / folder); `--set FIELD=VALUE`
 overrides an EnvParams field of the preset (typed, as the train command's
 `--set`). Writes metrics.json, curves_<agent>.csv, plots and table.txt
-(`agents.reports.write_report`).
+(`agents.reports.write_report`). An ordinary mistake (a missing file, a folder
+that is not a run, `--episodes 0`) ends in one `error:` line and exit status 2.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from agents.overrides import parse_fields, split_assignment
 from agents.evaluation import evaluate, record_episode
 from agents.policies import BUILTIN, Policy, builtin_policy, with_breaker
 from agents.reports import table, write_report
+from mapping_jax.cli import exit_with_error
 from mapping_jax.maps import MapBank, default_bank, load_bank, shipped_split
 from mapping_jax.types import EnvParams
 
@@ -120,13 +122,33 @@ def parse_overrides(items: Sequence[str]) -> dict[str, Any]:
     return parse_fields(EnvParams, dict(split_assignment(item) for item in items), "EnvParams")
 
 
+def check_arguments(args: argparse.Namespace) -> None:
+    """Raise a ValueError naming the first impossible count among the arguments."""
+    for name in ("episodes", "steps", "chunk"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise ValueError(f"--{name} must be >= 1, got {value}")
+    if not 0 <= args.episode_view < args.episodes:
+        raise ValueError(f"--episode-view must be an episode in 0..{args.episodes - 1}, got {args.episode_view}")
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """The command line; an ordinary mistake ends in one `error:` line and exit status 2."""
     args = build_parser().parse_args(argv)
+    try:
+        check_arguments(args)
+        return run(args)
+    except (ValueError, OSError) as error:  # MapFormatError is a ValueError; FileNotFoundError an OSError
+        exit_with_error(error)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Evaluate the agents of the parsed command line and write the report."""
     try:
         overrides = parse_overrides(args.overrides)
         params = EnvParams.preset(args.preset, **overrides)
     except ValueError as error:
-        sys.exit(f"error: --set: {error}")
+        raise ValueError(f"--set: {error}") from None
     maps = resolve_maps(args.maps, params)
     steps = params.max_steps if args.steps is None else args.steps
     breaker = {"auto": None, "on": True, "off": False}[args.breaker]

@@ -10,39 +10,56 @@ or a field name only one part has (`lr`, `torso`); `none` switches off a
 field that can be off (`exploration.off_step=none`). The run directory's
 layout is described in `agents.runs`. `--steps` / `--minutes` bound this
 invocation: the run stops at a chunk boundary, checkpoints and exits (a later
---resume continues; a larger --steps extends total_env_steps).
+--resume continues; a larger --steps extends total_env_steps). A damaged latest
+checkpoint falls back to the older intact one (with a warning); if none is
+intact the command stops with an error and leaves every file of the run as it
+is. Ordinary mistakes end in one `error:` line and exit status 2.
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-from agents.checkpoint import latest_checkpoint
+from agents.checkpoint import CheckpointError, checkpoints_newest_first
 from agents.config import TrainConfig
 from agents.overrides import apply_overrides
 from agents.envs import make_env
 from agents.presets import PRESETS, get_config
 from agents.replay import bytes_per_transition
 from agents.runs import CHECKPOINT_DIR, CONFIG_FILE, load_config, train, training_maps
+from mapping_jax.cli import exit_with_error, plain_warnings
 
 
 def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
-    """The run's config: from `out/config.json` when resuming, else preset + overrides. (config, resuming)."""
+    """The run's config: from `out/config.json` when resuming, else preset + overrides. (config, resuming).
+
+    `--resume` continues the run in `--out` if it holds one (config.json and a
+    checkpoint folder; damaged checkpoints are handled when loading), or
+    starts a new one where `--config` is given and `--out` holds no run.
+    Raises ValueError / FileExistsError with the reason otherwise; never
+    treats a run with damaged checkpoints as a new one.
+    """
     out = Path(args.out)
     saved = out / CONFIG_FILE
-    resuming = bool(args.resume) and saved.exists() and latest_checkpoint(out / CHECKPOINT_DIR) is not None
-    if resuming:
+    if args.resume and saved.exists():
+        if not checkpoints_newest_first(out / CHECKPOINT_DIR):
+            raise ValueError(f"--resume: {out} holds a run but no checkpoint to resume from (it stopped before its "
+                             "first checkpoint); start again in a new --out")
         config = load_config(out)
         if args.config and args.config != config.name:
             raise ValueError(f"--resume: {out} holds a {config.name!r} run, not {args.config!r}")
+        resuming = True
     else:
+        if args.resume and not args.config:
+            raise ValueError(f"--resume: {out} holds no run to resume (no {CONFIG_FILE}); "
+                             "start a new one with --config NAME")
         if not args.config:
             raise ValueError("--config is required for a new run")
-        if saved.exists() and not args.resume:
+        if saved.exists():
             raise FileExistsError(f"{out} already holds a run; pass --resume to continue it or choose another --out")
         config = get_config(args.config)
+        resuming = False
     overrides = list(args.set or [])
     if args.steps is not None:
         overrides.append(f"schedule.total_env_steps={args.steps}")
@@ -54,7 +71,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", choices=sorted(PRESETS), help="preset name (required for a new run)")
     parser.add_argument("--out", required=True, help="run directory")
@@ -70,17 +87,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
+    plain_warnings()
+    if args.minutes is not None and not args.minutes > 0:
+        exit_with_error(f"--minutes must be a positive number of minutes, got {args.minutes}")
     try:
         config, resuming = resolve_config(args)
     except (ValueError, FileExistsError) as error:
-        sys.exit(f"error: {error}")
+        exit_with_error(error)
     print(config.to_json(), flush=True)
     env = make_env(config.env, training_maps(config)[0])
     size = bytes_per_transition(config, env)
     print(f"replay: {config.buffer_rows} rows x {config.schedule.num_envs} envs, {size} bytes/transition, "
           f"{size * config.buffer_rows * config.schedule.num_envs / 2**20:.0f} MiB", flush=True)
-    train(config, Path(args.out), resuming, minutes=args.minutes, progress=not args.no_progress,
-          evaluate=not args.no_eval)
+    try:
+        train(config, Path(args.out), resuming, minutes=args.minutes, progress=not args.no_progress,
+              evaluate=not args.no_eval)
+    except CheckpointError as error:  # every checkpoint damaged: the run's files are left as they are
+        exit_with_error(f"{error}; the run's files were left untouched")
 
 
 if __name__ == "__main__":

@@ -233,6 +233,19 @@ def test_mapping_env_stores_illegal_then_legal_and_rebuilds_observations():
     assert np.all(np.asarray(legal.discount) > 0) and int(rows.state.map_id[r, b]) in (0, 1)
 
 
+def test_mapping_env_rejects_maps_out_of_the_height_range():
+    """The learner's env checks its maps where they are handed over (not inside the jitted step)."""
+    from mapping_jax.maps.bank import MapBank
+
+    config = get_config("tiny")
+    x, y, _ = config.env.params().grid_shape
+    too_high = MapBank(jnp.full((1, x, y), 15, jnp.int32).at[0, 0, 0].set(22))
+    with pytest.raises(ValueError, match=r"map heights span 15\.\.22 but must lie in 0\.\.13"):
+        make_env(config.env, too_high)
+    with pytest.raises(ValueError, match="maps are"):
+        make_env(config.env, MapBank(jnp.full((1, x + 1, y), 5, jnp.int32)))
+
+
 @pytest.mark.slow
 def test_short_run_beats_random_policy():
     """A few minutes of training on the small mapping preset: the greedy agent finds more litter than random."""

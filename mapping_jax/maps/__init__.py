@@ -37,6 +37,7 @@ from mapping_jax.maps.bank import (
     shipped_maps,
     shipped_split,
     split_bank,
+    validate_source,
 )
 from mapping_jax.maps.generator import TerrainGenerator
 from mapping_jax.maps.learned import LearnedGenerator, mixed_split
@@ -80,4 +81,5 @@ __all__ = [
     "shipped_maps",
     "shipped_split",
     "split_bank",
+    "validate_source",
 ]

@@ -26,10 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
+from mapping_jax.cli import exit_with_error
 from mapping_jax.types import EnvParams
 
 SPECIAL_INPUTS = ("default", "generated", "learned", "compare")
 ENV_DEFAULTS = EnvParams()
+
+
+def plural(count: int, noun: str) -> str:
+    """'1 map', '2 maps'."""
+    return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
 def _levels(args: argparse.Namespace, n_z: int) -> tuple[int, int]:
@@ -39,7 +45,7 @@ def _levels(args: argparse.Namespace, n_z: int) -> tuple[int, int]:
     else:
         lo, hi = max(0, args.altitude - args.sensor_range), args.altitude - 1
     if not 0 <= lo < hi <= n_z - 1:
-        raise SystemExit(f"error: levels ({lo}, {hi}) must satisfy 0 <= lo < hi <= Z - 1 = {n_z - 1}; pass --levels LO HI")
+        raise ValueError(f"levels ({lo}, {hi}) must satisfy 0 <= lo < hi <= Z - 1 = {n_z - 1}; pass --levels LO HI")
     return lo, hi
 
 
@@ -67,7 +73,7 @@ def convert(args: argparse.Namespace) -> None:
     n_x, n_y, n_z = args.shape
     levels = _levels(args, n_z)
     if args.input == "compare":
-        raise SystemExit("error: 'compare' is for preview only; convert 'default', 'generated' or 'learned'")
+        raise ValueError("'compare' is for preview only; convert 'default', 'generated' or 'learned'")
     if args.input in ("generated", "learned"):
         heights = _generated((n_x, n_y), levels, args.count, args.seed, args.input)
         names = [f"{args.input}[{n}]" for n in range(len(heights))]
@@ -78,7 +84,7 @@ def convert(args: argparse.Namespace) -> None:
             raw = [(f"{i}.xyz", h) for i, h in zip(ids, native)]
         else:
             voxels = tuple(args.voxels) if args.voxels else None
-            raw = load_maps(args.input, voxels=voxels, missing=args.missing)
+            raw = load_maps(args.input, voxels=voxels, missing=args.missing, force=args.force)
             ids = np.arange(len(raw))
         prepared = []
         for name, h in raw:
@@ -98,7 +104,7 @@ def convert(args: argparse.Namespace) -> None:
         names=np.asarray(names, dtype=str),
         levels=np.asarray(levels, np.int32),
     )
-    print(f"wrote {len(heights)} maps of {n_x} x {n_y} with heights {levels[0]}..{levels[1]} to {output}")
+    print(f"wrote {plural(len(heights), 'map')} of {n_x} x {n_y} with heights {levels[0]}..{levels[1]} to {output}")
 
 
 def preview(args: argparse.Namespace) -> None:
@@ -130,7 +136,8 @@ def preview(args: argparse.Namespace) -> None:
         else:
             from mapping_jax.maps.loaders import map_files
 
-            bank = load_bank(args.input, params, levels=levels, voxels=tuple(args.voxels) if args.voxels else None)
+            bank = load_bank(args.input, params, levels=levels, voxels=tuple(args.voxels) if args.voxels else None,
+                             force=args.force)
             names = [p.name for p in map_files(args.input)]
             names = names if len(names) == bank.size else [f"#{n}" for n in range(bank.size)]  # stacks: one file, many maps
         shown = np.arange(min(args.count, bank.size))
@@ -167,7 +174,7 @@ def preview(args: argparse.Namespace) -> None:
     output.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(output, dpi=args.dpi)
     plt.close(figure)
-    print(f"wrote a sheet of {len(heights)} maps to {output}")
+    print(f"wrote a sheet of {plural(len(heights), 'map')} to {output}")
 
 
 def compare_sheet(params: EnvParams, levels: tuple[int, int], args: argparse.Namespace) -> None:
@@ -200,6 +207,8 @@ def build_parser() -> argparse.ArgumentParser:
                          help="voxel counts for .xyz clouds (default: one per unit of the bounding box)")
         sub.add_argument("--count", type=int, default=16, help="maps to generate / show (default 16)")
         sub.add_argument("--seed", type=int, default=0, help="seed for generated maps and litter (default 0)")
+        sub.add_argument("--force", action="store_true",
+                         help="accept degenerate input: clouds with mostly empty columns, (H, W, 3) arrays")
 
     to_npz = commands.add_parser("convert", help="resize and quantise maps into an .npz bank", description=convert.__doc__)
     add_common(to_npz)
@@ -254,11 +263,11 @@ def train_generator(args: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.count < 1:
-        raise SystemExit("error: --count must be >= 1")
+        exit_with_error("--count must be >= 1")
     try:
         args.run(args)
     except ValueError as error:  # includes MapFormatError: name the file and the problem, no traceback
-        raise SystemExit(f"error: {error}") from None
+        exit_with_error(error)
     return 0
 
 

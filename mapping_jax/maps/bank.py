@@ -106,8 +106,11 @@ class MapBank:
     augment: bool = struct.field(pytree_node=False, default=True)
 
     def __post_init__(self) -> None:
-        if self.ids is None:
-            object.__setattr__(self, "ids", jnp.arange(self.heights.shape[0], dtype=jnp.int32))
+        if self.ids is None:  # built by a user (a pytree rebuilt by JAX always has its ids)
+            shape = tuple(getattr(self.heights, "shape", ()))
+            if len(shape) != 3:
+                raise ValueError(f"map bank heights must be an array of shape (N, X, Y), got shape {shape}")
+            object.__setattr__(self, "ids", jnp.arange(shape[0], dtype=jnp.int32))
 
     @property
     def size(self) -> int:
@@ -164,6 +167,25 @@ class MapBank:
         if indices.min() < -self.size or indices.max() >= self.size:
             raise ValueError(f"subset indices must be in 0..{self.size - 1}, got {indices.min()}..{indices.max()}")
         return MapBank(heights=self.heights[indices], ids=self.ids[indices], augment=self.augment)
+
+
+def validate_source(source, params):
+    """`source.validate(params)` where the source has one and its arrays are concrete; returns source.
+
+    Every entry point that is handed maps (`reset`, the gymnasium envs, the
+    evaluation protocol, the trainer) calls this once, outside the jitted
+    step: maps out of the height range would otherwise give silent garbage
+    (an agent inside the seafloor, observations outside [-1, 1]). Inside a
+    jit trace whose maps are arguments (tracers) nothing can be checked, so
+    nothing is: check them where they are handed over.
+    """
+    check = getattr(source, "validate", None)
+    if check is not None:
+        try:
+            check(params)
+        except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+            pass
+    return source
 
 
 def sample_map(key: chex.PRNGKey, source) -> MapDraw:
@@ -249,7 +271,7 @@ def load_bank(path: str | Path, params, levels: tuple[int, int] | None = None, a
     """Maps from a file or a folder (its map files in sorted name order) as a bank.
 
     Every map is resized to params' X x Y (area average) and quantised to
-    `levels` (default `params.height_range`). `load_options` (e.g. `voxels`,
+    `levels` (default `params.height_range`). `load_options` (e.g. `voxels`, `force`,
     `missing`) go to `mapping_jax.maps.loaders.load_heights`. ids are load positions.
     """
     from mapping_jax.maps.loaders import MapFormatError, load_maps
