@@ -35,7 +35,6 @@ from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import serialization
 
 from agents.policies import with_breaker

@@ -125,5 +125,5 @@ def test_every_file_is_fsynced(tmp_path, monkeypatch):
     path = save_checkpoint(tmp_path, _tree(1), {}, tag=1)
     names = {os.path.basename(p) for p in synced}
     leaves = {f"leaf_{i:05d}.npy" for i in range(len(jax.tree.leaves(_tree(1))))}
-    assert leaves | {"manifest.json", f".LATEST.tmp", tmp_path.name} <= names, names
+    assert leaves | {"manifest.json", ".LATEST.tmp", tmp_path.name} <= names, names
     assert path.exists()

@@ -13,7 +13,7 @@ from gymnax.environments import spaces  # noqa: E402
 from gymnax.wrappers.purerl import LogWrapper  # noqa: E402
 
 from mapping_jax import env as functional  # noqa: E402
-from mapping_jax.gymnax_env import GymnaxParams, UnderwaterMapping, installed_step_api  # noqa: E402
+from mapping_jax.gymnax_env import UnderwaterMapping, installed_step_api  # noqa: E402
 from mapping_jax.types import EnvParams  # noqa: E402
 from conftest import random_bank  # noqa: E402
 

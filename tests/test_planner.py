@@ -11,16 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from agents.policies import (
-    MINUS_X,
-    PLUS_X,
-    builtin_policy,
-    expected_cell_reward,
-    litter_prior,
-    path_rewards,
-    planner_policy,
-    planner_scores,
-)
+from agents.planner import expected_cell_reward, litter_prior, path_rewards, planner_policy, planner_scores
+from agents.policies import MINUS_X, PLUS_X, builtin_policy
 from mapping_jax.env import init_state, legal_action_mask, step
 from mapping_jax.litter import litter_layers, place_litter
 from mapping_jax.observation import observe
@@ -285,7 +277,7 @@ def test_planner_by_name_and_bad_settings():
 
 
 def test_expected_cell_reward_lumps_many_measurements_closely():
-    from agents.policies import MAX_MEASUREMENTS
+    from agents.planner import MAX_MEASUREMENTS
 
     params, a, n, q = LARGE, 1.5, MAX_MEASUREMENTS + 8, 0.3
     c = 1.0 / (1.0 + math.exp(-a))
