@@ -73,8 +73,8 @@ def train_all(out: Path, variants: list[str], seeds: list[int], jobs: int) -> No
             variant, seed = pending.pop(0)
             command = train_command(out, variant, seed)
             print(" ".join(command[1:]), flush=True)
-            log = open(run_dir(out, variant, seed).with_suffix(".log"), "a")
-            running.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT))
+            with open(run_dir(out, variant, seed).with_suffix(".log"), "a") as log:  # the child keeps its copy
+                running.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT))
         time.sleep(5)
 
 
