@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from mapping_jax.maps import TerrainGenerator, default_bank, sample_map
+from mapping_jax.maps.quality import largest_component
 from mapping_jax.types import EnvParams
 
 LEVELS = (3, 13)
@@ -27,23 +28,7 @@ def batch(generator):
 
 def largest_component_fraction(mask: np.ndarray) -> float:
     """Share of True cells in the largest 8-connected component of `mask`."""
-    labels = -np.ones(mask.shape, int)
-    sizes = []
-    for seed in zip(*np.nonzero(mask)):
-        if labels[seed] >= 0:
-            continue
-        labels[seed] = len(sizes)
-        stack, size = [seed], 0
-        while stack:
-            i, j = stack.pop()
-            size += 1
-            for a in range(max(i - 1, 0), min(i + 2, mask.shape[0])):
-                for b in range(max(j - 1, 0), min(j + 2, mask.shape[1])):
-                    if mask[a, b] and labels[a, b] < 0:
-                        labels[a, b] = len(sizes)
-                        stack.append((a, b))
-        sizes.append(size)
-    return max(sizes) / mask.sum()
+    return largest_component(mask) / mask.sum()
 
 
 def test_output_shape_dtype_and_range(generator, batch):
@@ -94,3 +79,11 @@ def test_other_shapes_levels_and_sample_map():
     assert small.shape == (27, 27) and small.levels == (2, 9)
     assert not jax.tree.leaves(generator)  # all fields static: nothing to batch or trace
     assert jnp.issubdtype(draw.heights.dtype, jnp.integer)
+
+
+def test_largest_component_counts_8_connected_cells():
+    mask = np.zeros((6, 6), bool)
+    mask[0, 0] = mask[1, 1] = mask[2, 2] = True  # diagonal: one 8-connected region of 3
+    mask[5, 3:6] = mask[4, 5] = True  # a separate region of 4
+    assert largest_component(mask) == 4
+    assert largest_component(np.zeros((3, 3), bool)) == 0
