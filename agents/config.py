@@ -142,6 +142,10 @@ class EnvConfig(_Part):
             overrides["max_steps"] = self.max_steps
         return EnvParams.preset(self.preset, **overrides)
 
+    def network_env_params(self) -> EnvParams | None:
+        """What `agents.networks.make_network` is given: the mapping env's params (None for the gridworld)."""
+        return self.params() if self.kind == "mapping" else None
+
     def eval_params(self) -> EnvParams:
         """Validation protocol (section 5): start at the map centre, collisions forbidden."""
         return dataclasses.replace(self.params(), collision_mode="forbid", start="centre")
@@ -153,7 +157,9 @@ class NetworkConfig(_Part):
 
     algorithm: Literal["rainbow", "dddqn"] = "rainbow"
     torso: Literal["deep", "shallow"] = "deep"
-    view: Literal["global", "egocentric"] = "global"  # the observation as it is | agent-centred (networks.egocentric_view)
+    # the observation as it is | agent-centred (networks.egocentric_view) | agent-centred plus the
+    # reward each cell still pays under the litter's depth prior (networks.value_channel)
+    view: Literal["global", "egocentric", "egocentric_value"] = "global"
     dueling: bool = True
     num_atoms: int = 51
     v_min: float = -10.0
@@ -328,6 +334,8 @@ class TrainConfig:
              f"buffer_size={replay.buffer_size} must hold at least num_envs * (n_step + 2) = "
              f"{schedule.num_envs * (replay.n_step + 2)} transitions"),
             (not (replay.priority == "loss" and not self.network.rainbow), "priority='loss' needs algorithm='rainbow'"),
+            (not (self.network.view == "egocentric_value" and env.kind != "mapping"),
+             f"view='egocentric_value' needs the mapping env, got kind={env.kind!r}"),
             (schedule.learning_starts >= replay.batch_size,
              f"learning_starts={schedule.learning_starts} must be >= batch_size={replay.batch_size}"),
             (schedule.learning_starts <= replay.buffer_size,

@@ -87,7 +87,7 @@ def make_train(config: TrainConfig, env: LearnerEnv) -> TrainFns:
     """Build the jitted init / block / chunk functions of `config` on `env`."""
     schedule, optimiser, net_config = config.schedule, config.optimiser, config.network
     num_envs = schedule.num_envs
-    network = make_network(net_config, env.num_actions)
+    network = make_network(net_config, env.num_actions, config.env.network_env_params())
     optimizer = make_optimizer(optimiser)
     replay_fns = make_replay(config, env)
     support = categorical_support(net_config.num_atoms, net_config.v_min, net_config.v_max)

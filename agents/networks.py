@@ -30,11 +30,13 @@ weights only, so the output is deterministic.
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from typing import Any, NamedTuple, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+
+from mapping_jax.litter import litter_prior
 
 Array = jax.Array
 
@@ -74,6 +76,7 @@ class NoisyDense(nn.Module):
 
     features: int
     sigma0: float = 0.5
+    env_params: Any = None  # mapping_jax EnvParams: only the value channel reads it
 
     @nn.compact
     def __call__(self, x: Array, noise_key: Array | None = None) -> Array:
@@ -150,8 +153,8 @@ class SpectralNormDense(nn.Module):
 # ---------------------------------------------------------------------------
 
 # Values of the egocentric channels outside the operating area: a wall of
-# maximal height, no belief, nothing left to discover, "outside".
-_OUTSIDE = (1.0, 0.0, -1.0, -1.0)
+# maximal height, no belief, nothing left to discover, nothing to gain, "outside".
+_OUTSIDE = (1.0, 0.0, -1.0, 0.0, -1.0)
 
 
 def agent_cell(obs: Array) -> Array:
@@ -165,17 +168,44 @@ def agent_cell(obs: Array) -> Array:
     return jnp.stack([flat // width - 1, flat % width - 1]).astype(jnp.int32)
 
 
-def egocentric_view(obs: Array) -> Array:
-    """(B, X+2, Y+2, 5) observations -> (B, S, S, 8) two-scale agent-centred views.
+def value_channel(obs: Array, params) -> Array:
+    """(B, X+2, Y+2, 5) observations -> (B, X, Y) float32 reward each cell still pays, scaled to [0, 1].
 
-    The map's height, belief and entropy channels plus an inside/outside
-    channel are re-centred on the agent's cell (`agent_cell`, so the view is a
-    function of the observation alone) on a 2S x 2S canvas, S = the next even
-    number >= max(X, Y): from any cell the whole map is on it. Cells off the
-    map take the `_OUTSIDE` values. Two S x S views are stacked on channels:
+    The planner's `remaining_value`, read from the observation alone: the
+    height channel gives the integer heights and with them the depth prior of
+    the litter (`mapping_jax.litter.litter_prior`, the section-5 placement
+    rule in expectation), the belief channel gives the log-odds l = 2 atanh(2b - 1).
+    A cell pays q / l_reward while l < log 999 (it is not labelled litter yet),
+    q = sigmoid(logit(prior) + l) the posterior of litter, and 1 / h_reward
+    while |l| < the discovery threshold; the sum is divided by
+    1 / l_reward + 1 / h_reward. (L and D are the env's permanent sets; from
+    the observation a cell whose belief fell back below a threshold counts
+    again, which the env would not pay: a feature, not the reward.)
+    """
+    levels = params.grid_shape[2]
+    interior = obs[:, 1:-1, 1:-1]
+    heights = jnp.round((interior[..., 0] + 1.0) * (levels - 1) / 2.0).astype(jnp.int32)
+    prior = jnp.clip(jax.vmap(lambda h: litter_prior(h, params))(heights), 1e-4, 1.0 - 1e-4)
+    logodds = 2.0 * jnp.arctanh(jnp.clip(interior[..., 1], -1.0 + 1e-6, 1.0 - 1e-6))
+    q = jax.nn.sigmoid(jnp.log(prior) - jnp.log1p(-prior) + logodds)
+    value = (jnp.where(logodds < params.litter_logodds, q, 0.0) / params.reward_l
+             + jnp.where(jnp.abs(logodds) < params.discovered_logodds, 1.0, 0.0) / params.reward_h)
+    return value / (1.0 / params.reward_l + 1.0 / params.reward_h)
 
-      channels 0-3  fine:   the central S x S crop (agent at [S/2, S/2]), full resolution;
-      channels 4-7  coarse: the whole canvas, 2 x 2 average-pooled (agent in cell [S/2, S/2]).
+
+def egocentric_view(obs: Array, extra: Array | None = None) -> Array:
+    """(B, X+2, Y+2, 5) observations -> (B, S, S, 8) two-scale agent-centred views ((B, S, S, 10) with `extra`).
+
+    The map's height, belief and entropy channels (plus `extra` (B, X, Y),
+    e.g. `value_channel`, when given) and an inside/outside channel are
+    re-centred on the agent's cell (`agent_cell`, so the view is a function
+    of the observation alone) on a 2S x 2S canvas, S = the next even number
+    >= max(X, Y): from any cell the whole map is on it. Cells off the map take
+    the `_OUTSIDE` values. Two S x S views of these C = 4 (5) maps are
+    stacked on channels:
+
+      channels 0..C-1   fine:   the central S x S crop (agent at [S/2, S/2]), full resolution;
+      channels C..2C-1  coarse: the whole canvas, 2 x 2 average-pooled (agent in cell [S/2, S/2]).
 
     Translation-equivariance of the convolutions then applies to the agent's
     surroundings: "unexplored valley two cells to my left" looks the same
@@ -184,21 +214,24 @@ def egocentric_view(obs: Array) -> Array:
     """
     size_x, size_y = obs.shape[1] - 2, obs.shape[2] - 2
     size = max(size_x, size_y) + max(size_x, size_y) % 2  # S
-    fill = jnp.asarray(_OUTSIDE, obs.dtype)
+    outside = _OUTSIDE if extra is not None else _OUTSIDE[:3] + _OUTSIDE[4:]
+    fill = jnp.asarray(outside, obs.dtype)
+    channels = len(outside)
+    extra = jnp.zeros(obs.shape[:1] + (size_x, size_y, 0), obs.dtype) if extra is None else extra[..., None]
 
-    def one(o: Array) -> Array:
-        maps = jnp.concatenate([o[1:-1, 1:-1, :3], jnp.ones((size_x, size_y, 1), o.dtype)], axis=-1)
+    def one(o: Array, e: Array) -> Array:
+        maps = jnp.concatenate([o[1:-1, 1:-1, :3], e, jnp.ones((size_x, size_y, 1), o.dtype)], axis=-1)
         canvas = jnp.pad(maps - fill, ((size, size), (size, size), (0, 0))) + fill
         x, y = agent_cell(o)
-        view = jax.lax.dynamic_slice(canvas, (x, y, 0), (2 * size, 2 * size, 4))  # agent at [S, S]
+        view = jax.lax.dynamic_slice(canvas, (x, y, 0), (2 * size, 2 * size, channels))  # agent at [S, S]
         fine = view[size // 2: size // 2 + size, size // 2: size // 2 + size]
-        coarse = view.reshape(size, 2, size, 2, 4).mean(axis=(1, 3))
+        coarse = view.reshape(size, 2, size, 2, channels).mean(axis=(1, 3))
         return jnp.concatenate([fine, coarse], axis=-1)
 
-    return jax.vmap(one)(obs)
+    return jax.vmap(one)(obs, extra.astype(obs.dtype))
 
 
-VIEWS = {"global": lambda obs: obs, "egocentric": egocentric_view}
+VIEWS = ("global", "egocentric", "egocentric_value")
 
 
 # ---------------------------------------------------------------------------
@@ -308,6 +341,7 @@ class QNetwork(nn.Module):
     num_actions: int
     torso: str = "deep"  # "deep" | "shallow"
     view: str = "global"  # "global" (the observation as it is) | "egocentric" (`egocentric_view`)
+    #                       | "egocentric_value" (`egocentric_view` with the `value_channel`)
     dueling: bool = True
     distributional: bool = True
     noisy: bool = True
@@ -315,6 +349,7 @@ class QNetwork(nn.Module):
     v_min: float = -10.0
     v_max: float = 10.0
     sigma0: float = 0.5
+    env_params: Any = None  # mapping_jax EnvParams: only the value channel reads it
 
     @nn.compact
     def __call__(
@@ -326,7 +361,12 @@ class QNetwork(nn.Module):
         if self.view not in VIEWS:
             raise ValueError(f"view must be one of {', '.join(VIEWS)}, got {self.view!r}")
         batch = obs.shape[0]
-        obs = VIEWS[self.view](obs)
+        if self.view == "egocentric":
+            obs = egocentric_view(obs)
+        elif self.view == "egocentric_value":
+            if self.env_params is None:
+                raise ValueError("view='egocentric_value' needs the env's parameters (QNetwork.env_params)")
+            obs = egocentric_view(obs, value_channel(obs, self.env_params))
         if self.torso == "deep":
             features = DeepTorso()(obs, update_spectral)
         elif self.torso == "shallow":
@@ -364,8 +404,9 @@ class QNetwork(nn.Module):
 # ---------------------------------------------------------------------------
 
 
-def make_network(config, num_actions: int) -> QNetwork:
-    """The QNetwork of a `agents.config.NetworkConfig` for an env with `num_actions` actions."""
+def make_network(config, num_actions: int, env_params: Any = None) -> QNetwork:
+    """The QNetwork of a `agents.config.NetworkConfig` for an env with `num_actions` actions
+    (`env_params`: the mapping env's EnvParams, needed by view="egocentric_value")."""
     return QNetwork(
         num_actions=num_actions,
         torso=config.torso,
@@ -377,4 +418,5 @@ def make_network(config, num_actions: int) -> QNetwork:
         v_min=config.v_min,
         v_max=config.v_max,
         sigma0=config.sigma0,
+        env_params=env_params,
     )

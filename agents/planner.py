@@ -21,40 +21,9 @@ import numpy as np
 from agents.policies import Policy
 from mapping_jax.dynamics import action_table
 from mapping_jax.env import legal_action_mask, pick_legal
-from mapping_jax.litter import litter_layers
+from mapping_jax.litter import litter_prior
 from mapping_jax.sensor import cast_rays
 from mapping_jax.types import EnvParams, EnvState
-
-
-
-
-def litter_prior(heights: chex.Array, params: EnvParams) -> chex.Array:
-    """(X, Y) float32 prior probability that each cell holds litter, from its depth layer alone.
-
-    The expectation of `mapping_jax.litter.place_litter`'s rule with every
-    count replaced by its mean: layer n (counted from the deepest level) has
-    N_n cells, of which N_n p_n are accepted on average; accepted cells are
-    taken deepest layer first until `litter_count` are placed, so layer n keeps
-    the fraction clip((count - accepted in deeper layers) / (N_n p_n), 0, 1) of
-    its accepted cells. Items still missing go to the non-accepted cells, again
-    deepest first. The prior sums to `litter_count` (when the map has that many cells).
-    """
-    levels = params.grid_shape[2]
-    layers = litter_layers(heights)
-    table = np.zeros(levels, np.float32)
-    given = np.asarray(params.litter_layer_probability, np.float32)[:levels]
-    table[: len(given)] = given
-    probs = jnp.asarray(table)
-    cells = jnp.bincount(layers.reshape(-1), length=levels).astype(jnp.float32)
-
-    def fill(expected: chex.Array, demand: chex.Array) -> chex.Array:
-        before = jnp.cumsum(expected) - expected
-        return jnp.clip((demand - before) / jnp.maximum(expected, 1e-9), 0.0, 1.0)
-
-    accepted, rejected = cells * probs, cells * (1.0 - probs)
-    missing = jnp.maximum(params.litter_count - jnp.sum(accepted), 0.0)
-    per_layer = probs * fill(accepted, params.litter_count) + (1.0 - probs) * fill(rejected, missing)
-    return per_layer[layers]
 
 
 MAX_MEASUREMENTS = 16  # per cell and path; more are lumped into this many (see expected_cell_reward)

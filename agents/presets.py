@@ -7,8 +7,9 @@ Presets (`PRESETS`): section 5.1 `dddqn_small`, section 5.2 / Table 1
 `rainbow_large*` with the paper's hyper-parameters; `cpu`, tuned to learn
 within about an hour on a 2-core CPU (large env, collision-free, shallow
 torso, many parallel envs, larger learning rate, smaller buffer); `cpu_ego`,
-the learning study's best so far (`cpu` with the egocentric view and staggered
-episode starts); `tiny`
+`cpu` with the egocentric view and staggered episode starts; `cpu_value`,
+`cpu_ego` plus a channel of the reward each cell still pays under the
+litter's depth prior; `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -74,6 +75,9 @@ PRESETS: dict[str, TrainConfig] = {
     # The learning study's best setting so far (experiments/study.py): the network sees an
     # agent-centred two-scale view (networks.egocentric_view) and the envs' episodes are staggered.
     "cpu_ego": _with(_CPU, network=dict(view="egocentric"), schedule=dict(stagger_starts=True)),
+    # cpu_ego plus the value channel: the reward each cell still pays under the litter's depth prior
+    # (networks.value_channel), read from the observation; the study's best (experiments/study_results.md).
+    "cpu_value": _with(_CPU, network=dict(view="egocentric_value"), schedule=dict(stagger_starts=True)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

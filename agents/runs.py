@@ -91,7 +91,7 @@ def load_run(run_dir) -> tuple[TrainConfig, QNetwork, Variables]:
     run_dir = Path(run_dir)
     config = load_config(run_dir)
     env = make_env(config.env, maps=_shape_only_maps(config))
-    network = make_network(config.network, env.num_actions)
+    network = make_network(config.network, env.num_actions, config.env.network_env_params())
     obs = jnp.zeros((1,) + tuple(env.obs_shape), jnp.float32)
     template = dict(jax.eval_shape(network.init, jax.random.PRNGKey(0), obs))
     try:

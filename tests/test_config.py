@@ -107,6 +107,13 @@ def test_every_field_is_type_checked_when_given_programmatically(part, field, va
         part(**{field: value})
 
 
+def test_the_value_view_needs_the_mapping_env():
+    with pytest.raises(ValueError, match="view='egocentric_value' needs the mapping env, got kind='coverage'"):
+        get_config("coverage", network=dict(view="egocentric_value"))
+    assert get_config("cpu_value").env.network_env_params() == get_config("cpu_value").env.params()
+    assert get_config("coverage").env.network_env_params() is None
+
+
 def test_inf_only_where_it_means_something_and_ints_become_floats():
     assert math.isinf(EnvConfig(reward_h=math.inf).reward_h)
     with pytest.raises(ValueError, match="reward_l must be finite"):

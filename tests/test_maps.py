@@ -26,7 +26,6 @@ from mapping_jax.maps import (
     prepare_map,
     quantise,
     resize,
-    sample_map,
     shipped_maps,
     split_bank,
 )
@@ -350,8 +349,6 @@ def test_vmapped_sample_draws_different_real_maps():
     # Each draw is the bank map in the stated orientation.
     expected = jax.jit(jax.vmap(bank.get))(draws.map_id, draws.augmentation).heights
     np.testing.assert_array_equal(draws.heights, expected)
-    same = jax.jit(jax.vmap(lambda k: sample_map(k, bank)))(keys)
-    np.testing.assert_array_equal(same.heights, draws.heights)
     fixed = MapBank(heights=bank.heights, augment=False)
     assert not np.any(np.asarray(jax.jit(jax.vmap(fixed.sample))(keys).augmentation))
 

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mapping_jax.maps import TerrainGenerator, default_bank, sample_map
+from mapping_jax.maps import TerrainGenerator, default_bank
 from mapping_jax.maps.quality import largest_component
 from mapping_jax.types import EnvParams
 
@@ -70,9 +70,9 @@ def test_looks_like_the_real_maps(batch):
         assert np.median(connected) > 0.8, (name, np.median(connected))
 
 
-def test_other_shapes_levels_and_sample_map():
+def test_other_shapes_and_levels():
     generator = TerrainGenerator(shape=(20, 28), levels=(0, 23), n_branches=3, n_twigs=1)
-    draw = jax.jit(lambda k: sample_map(k, generator))(jax.random.key(7))
+    draw = jax.jit(generator.sample)(jax.random.key(7))
     assert draw.heights.shape == (20, 28)
     assert int(draw.heights.min()) == 0 and int(draw.heights.max()) == 23
     small = TerrainGenerator.from_params(EnvParams.small(), levels=(2, 9))

@@ -191,21 +191,22 @@ def test_deep_net_spectral_layer_is_normalised_at_init(rainbow_deep):
 # ---------------------------------------------------------------------------
 
 
-def _egocentric_numpy(obs: np.ndarray) -> np.ndarray:
-    """Literal reading of `egocentric_view` for one obs: loop over view cells."""
+def _egocentric_numpy(obs: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
+    """Literal reading of `egocentric_view` for one obs (and its extra (X, Y) map): loop over view cells."""
     size_x, size_y = obs.shape[0] - 2, obs.shape[1] - 2
     size = max(size_x, size_y) + max(size_x, size_y) % 2
     x, y = np.argwhere(obs[..., 3] > -1)[0] - 1
-    outside = np.array([1.0, 0.0, -1.0, -1.0])
+    outside = np.array([1.0, 0.0, -1.0, -1.0] if extra is None else [1.0, 0.0, -1.0, 0.0, -1.0])
 
     def cell(i: int, j: int) -> np.ndarray:
         if 0 <= i < size_x and 0 <= j < size_y:
-            return np.append(obs[i + 1, j + 1, :3], 1.0)
+            inside = obs[i + 1, j + 1, :3] if extra is None else np.append(obs[i + 1, j + 1, :3], extra[i, j])
+            return np.append(inside, 1.0)
         return outside
 
     canvas = np.array([[cell(x + di, y + dj) for dj in range(-size, size)] for di in range(-size, size)])
     fine = canvas[size // 2: size // 2 + size, size // 2: size // 2 + size]
-    coarse = canvas.reshape(size, 2, size, 2, 4).mean(axis=(1, 3))
+    coarse = canvas.reshape(size, 2, size, 2, len(outside)).mean(axis=(1, 3))
     return np.concatenate([fine, coarse], axis=-1)
 
 
@@ -227,6 +228,11 @@ def test_egocentric_view_matches_numpy_and_centres_the_agent(preset):
         np.testing.assert_allclose(views[b], _egocentric_numpy(np.asarray(obs[b])), atol=1e-6)
         x, y = np.asarray(state.position[b, :2])
         np.testing.assert_allclose(views[b, size // 2, size // 2, :3], obs[b, x + 1, y + 1, :3], atol=1e-6)
+    extra = jax.random.uniform(jax.random.PRNGKey(5), (5,) + params.grid_shape[:2])
+    views = np.asarray(jax.jit(egocentric_view)(obs, extra))
+    assert views.shape == (5, size, size, 10)
+    for b in range(5):
+        np.testing.assert_allclose(views[b], _egocentric_numpy(np.asarray(obs[b]), np.asarray(extra[b])), atol=1e-6)
 
 
 def test_egocentric_view_is_translation_equivariant():
@@ -257,6 +263,40 @@ def test_egocentric_view_is_translation_equivariant():
     assert not np.array_equal(views[0, ..., 4:], views[1, ..., 4:])  # the map border is elsewhere
 
 
+def test_value_channel_closed_form():
+    """Two depth layers, beliefs on both sides of the L and D thresholds: the channel is the planner's
+    remaining value q / l + [not in D] / h (q the posterior of the depth prior and the belief), scaled."""
+    from agents.networks import value_channel
+    from agents.planner import PlannerCarry, remaining_value
+    from mapping_jax.litter import litter_prior
+    from mapping_jax.observation import observe
+    from mapping_jax.types import EnvParams, EnvState
+
+    params = EnvParams.large()
+    heights = np.full((32, 32), 9, np.int32)
+    heights[:8] = 4  # a valley: the deepest layer
+    logodds = np.zeros((32, 32), np.float32)
+    logodds[0, :4] = [7.5, 9.5, -9.5, -2.0]  # labelled; labelled and discovered; discovered; neither
+    state = EnvState(heights=jnp.asarray(heights), litter=jnp.zeros((32, 32), bool), belief=jnp.asarray(logodds),
+                     labelled=jnp.asarray(logodds >= params.litter_logodds),
+                     discovered=jnp.asarray(np.abs(logodds) >= params.discovered_logodds),
+                     position=jnp.array([16, 16, 14]), rotation=jnp.eye(3, dtype=jnp.int32), step=jnp.int32(0),
+                     entropy_sum=jnp.float32(0), n_found=jnp.int32(0), n_false=jnp.int32(0),
+                     n_labelled=jnp.int32(0), n_discovered=jnp.int32(0),
+                     position_history=-jnp.ones((22, 3), jnp.int32), map_id=jnp.int32(0), augmentation=jnp.int32(0))
+    got = np.asarray(value_channel(observe(state, params)[None], params)[0])
+    prior = np.clip(np.asarray(litter_prior(jnp.asarray(heights), params)), 1e-4, 1 - 1e-4)
+    q = 1.0 / (1.0 + (1.0 - prior) / prior * np.exp(-logodds))
+    expected = np.where(logodds >= params.litter_logodds, 0.0, q) / params.reward_l + np.where(
+        np.abs(logodds) >= params.discovered_logodds, 0.0, 1.0) / params.reward_h
+    scale = 1.0 / params.reward_l + 1.0 / params.reward_h
+    np.testing.assert_allclose(got, expected / scale, rtol=1e-4, atol=1e-6)
+    assert got[0, 1] == 0.0 and got[10, 10] < got[5, 10] <= 1.0  # paid out; the valley is worth more
+    carry = PlannerCarry(prior_logodds=jnp.log(prior) - jnp.log1p(-prior), cells=None, log_ratio=None)
+    planner = np.asarray(remaining_value(state, carry, params)).reshape(32, 32) / scale
+    np.testing.assert_allclose(got, planner, rtol=1e-4, atol=1e-6)
+
+
 def test_egocentric_network_runs_on_observations():
     net = QNetwork(num_actions=8, torso="shallow", view="egocentric", num_atoms=11)
     obs = _obs(jax.random.PRNGKey(0), 2).at[..., 3].set(-1.0).at[:, 5, 7, 3].set(0.2)
@@ -265,3 +305,18 @@ def test_egocentric_network_runs_on_observations():
     assert net.apply(variables, obs).q_values.shape == (2, 8)
     with pytest.raises(ValueError, match="view must be one of"):
         QNetwork(num_actions=8, torso="shallow", view="polar").init(jax.random.PRNGKey(1), obs)
+    with pytest.raises(ValueError, match="needs the env's parameters"):
+        QNetwork(num_actions=8, torso="shallow", view="egocentric_value").init(jax.random.PRNGKey(1), obs)
+
+
+def test_egocentric_value_network_sees_ten_channels():
+    from agents.networks import make_network
+    from agents.presets import get_config
+
+    config = get_config("cpu_value")
+    net = make_network(config.network, 8, config.env.network_env_params())
+    obs = jnp.zeros((2, 34, 34, 5)).at[..., 3].set(-1.0).at[:, 5, 7, 3].set(0.2)
+    variables = net.init(jax.random.PRNGKey(1), obs)
+    assert variables["params"]["ShallowTorso_0"]["Conv_0"]["kernel"].shape == (8, 8, 10, 32)
+    q = jax.jit(lambda v, o: net.apply(v, o).q_values)(variables, obs)
+    assert q.shape == (2, 8) and bool(jnp.all(jnp.isfinite(q)))

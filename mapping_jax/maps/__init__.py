@@ -9,11 +9,11 @@ makes a new map per key inside jit; `LearnedGenerator` does the same with a
 small GAN trained on the real training maps (weights shipped). `MapMixture`
 draws from several sources by weight; `materialise` turns N generated maps into
 a bank and `concat_banks` joins banks, so `mixed_split(params, n)` is the shared
-split with n generated maps added to train. Any source works with `sample_map(key, source)`.
+split with n generated maps added to train. Every source draws with `source.sample(key)`.
 
     bank = default_bank(EnvParams.large())          # 110 shipped real maps
     train, val = shipped_split(params)              # the shared split: 67 train, 40 held out
-    draw = sample_map(key, train)                   # MapDraw(heights, map_id, augmentation)
+    draw = train.sample(key)                        # MapDraw(heights, map_id, augmentation)
     gen = TerrainGenerator.from_params(EnvParams.large())
     learned = LearnedGenerator.from_params(EnvParams.large())
     train, val = mixed_split(params, 500)           # 67 real + 500 generated train maps
@@ -33,7 +33,6 @@ from mapping_jax.maps.bank import (
     dihedral,
     load_bank,
     materialise,
-    sample_map,
     shipped_maps,
     shipped_split,
     split_bank,
@@ -77,7 +76,6 @@ __all__ = [
     "prepare_map",
     "quantise",
     "resize",
-    "sample_map",
     "shipped_maps",
     "shipped_split",
     "split_bank",

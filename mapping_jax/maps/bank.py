@@ -1,7 +1,7 @@
 """Map banks: a stack of height maps that `reset` draws from.
 
 A map source is any pytree with a `sample(key) -> MapDraw` method that is pure,
-jittable and vmappable over keys; `sample_map(key, source)` calls it. Sources:
+jittable and vmappable over keys. Sources:
 
 * `MapBank`: real or loaded maps, each used in its 8 dihedral orientations
   (rotations and mirrors), as the paper augments its training set.
@@ -186,11 +186,6 @@ def validate_source(source, params):
         except (jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
             pass
     return source
-
-
-def sample_map(key: chex.PRNGKey, source) -> MapDraw:
-    """Draw one map from any map source (`MapBank`, `TerrainGenerator`, ...): `source.sample(key)`."""
-    return source.sample(key)
 
 
 def split_bank(bank: MapBank, n_val: int, key: chex.PRNGKey | None = None) -> tuple[MapBank, MapBank]:
