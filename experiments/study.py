@@ -5,7 +5,10 @@
 
 Every variant is the `cpu` preset with a few `--set` overrides (`VARIANTS`)
 and the study schedule (`SCHEDULE`, the same env-step budget for every
-variant). Each (variant, seed) is one `experiments.train` run in
+variant); a finalist (`FINALS`) is a preset on its own full schedule:
+
+    python -m experiments.study --out runs/final --variants cpu_value --seeds 0 1 2 --jobs 3
+ Each (variant, seed) is one `experiments.train` run in
 `OUT/<variant>_s<seed>`: finished runs are skipped, interrupted ones resume
 bit for bit (`--resume`). `--jobs 2` trains two runs at a time.
 
@@ -15,7 +18,10 @@ caches the curve in `<run>/study_eval.json`, and writes `OUT/study.md`: per
 variant the litter found after 25 / 50 / 100 / 200 / 350 / 400 steps as mean
 +- std over seeds, with the env steps, updates and training minutes reached
 (from `metrics.jsonl`, so variants of different speed can be compared at
-equal wall-clock too).
+equal wall-clock too), then the lawn mower, greedy information gain and the
+planner on the same maps, litter and noise (`OUT/baselines.json`); and
+`OUT/study.png`: every variant's mean curve with its min-max band over seeds,
+and the baselines' mean curves.
 """
 
 from __future__ import annotations
@@ -41,7 +47,11 @@ VARIANTS: dict[str, tuple[str, ...]] = {
     "global": (),  # the cpu preset as it is
     "egocentric": ("view=egocentric",),
     "ego_stagger": ("view=egocentric", "stagger_starts=true"),
+    "ego_value": ("view=egocentric_value", "stagger_starts=true"),  # plus the value channel
 }
+
+# Finalists: presets trained on their own (full) schedule, `--config NAME` and the seed only.
+FINALS = ("cpu_value",)
 
 
 def run_dir(out: Path, variant: str, seed: int) -> Path:
@@ -54,6 +64,8 @@ def train_command(out: Path, variant: str, seed: int) -> list[str]:
     command = [sys.executable, "-m", "experiments.train", "--out", str(path), "--no-progress"]
     if (path / "config.json").exists():
         return command + ["--resume"]
+    if variant in FINALS:
+        return command + ["--config", variant, "--set", f"seed={seed}"]
     sets = [f"seed={seed}", *SCHEDULE, *VARIANTS[variant]]
     return command + ["--config", "cpu"] + [arg for s in sets for arg in ("--set", s)]
 
@@ -78,10 +90,19 @@ def train_all(out: Path, variants: list[str], seeds: list[int], jobs: int) -> No
         time.sleep(5)
 
 
+BASELINES = ("lawnmower", "greedy", "planner")
+
+
+def _litter(results) -> dict:
+    """The mean litter found after each of STEPS and the mean curve over steps 0..T."""
+    return dict(litter={str(t): results.row(t)["mean"] for t in STEPS},
+                curve=results.litter_found.mean(axis=0).round(4).tolist())
+
+
 def run_curve(path: Path) -> dict:
     """Litter-found statistics of a run's final policy (cached in study_eval.json)."""
     cache = path / "study_eval.json"
-    if cache.exists():
+    if cache.exists() and "curve" in json.loads(cache.read_text()):
         return json.loads(cache.read_text())
     from agents.evaluation import evaluate
     from agents.policies import with_breaker
@@ -94,10 +115,29 @@ def run_curve(path: Path) -> dict:
     record = dict(
         env_steps=metrics[-1]["env_steps"], updates=metrics[-1]["updates"],
         minutes=sum(m["chunk_seconds"] for m in metrics) / 60.0,
-        litter={str(t): results.row(t)["mean"] for t in STEPS},
+        **_litter(results),
     )
     cache.write_text(json.dumps(record, indent=1))
     return record
+
+
+def baseline_curves(out: Path, run: Path) -> dict[str, dict]:
+    """The non-learned agents (`BASELINES`) on the same maps, litter and noise as `run`'s evaluation
+    (README protocol, no oscillation breaker), cached in OUT/baselines.json."""
+    cache = out / "baselines.json"
+    if cache.exists():
+        return json.loads(cache.read_text())
+    from agents.evaluation import evaluate
+    from agents.policies import builtin_policy
+    from agents.runs import load_config, training_maps
+
+    config = load_config(run)
+    _, validation = training_maps(config)
+    params = config.env.eval_params()
+    records = {name: _litter(evaluate(builtin_policy(name, params), params, validation, episodes=40, seed=0))
+               for name in BASELINES}
+    cache.write_text(json.dumps(records))
+    return records
 
 
 def report(out: Path, variants: list[str], seeds: list[int]) -> str:
@@ -105,17 +145,30 @@ def report(out: Path, variants: list[str], seeds: list[int]) -> str:
     header = ("| variant | overrides | seeds | " + " | ".join(f"@{t}" for t in STEPS)
               + " | env steps | updates | train min |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
+    curves, first_run = {}, None
     for variant in variants:
-        runs = [run_curve(run_dir(out, variant, s)) for s in seeds if finished(run_dir(out, variant, s))]
+        paths = [run_dir(out, variant, s) for s in seeds if finished(run_dir(out, variant, s))]
+        runs = [run_curve(path) for path in paths]
         if not runs:
             continue
+        first_run = first_run or paths[0]
+        curves[f"{variant} ({len(runs)} seeds)"] = np.array([r["curve"] for r in runs])
         cells = []
         for t in STEPS:
             values = np.array([r["litter"][str(t)] for r in runs])
             cells.append(f"{values.mean():.1f} ± {values.std():.1f}")
         mean = lambda key: np.mean([r[key] for r in runs])
-        lines.append(f"| {variant} | {' '.join(VARIANTS[variant]) or '(cpu preset)'} | {len(runs)} | "
+        overrides = f"(preset {variant})" if variant in FINALS else " ".join(VARIANTS[variant]) or "(cpu preset)"
+        lines.append(f"| {variant} | {overrides} | {len(runs)} | "
                      + " | ".join(cells) + f" | {mean('env_steps'):.0f} | {mean('updates'):.0f} | {mean('minutes'):.0f} |")
+    if first_run is not None:
+        for name, record in baseline_curves(out, first_run).items():
+            lines.append(f"| (baseline) {name} | – | – | " + " | ".join(f"{record['litter'][str(t)]:.1f}" for t in STEPS)
+                         + " | – | – | – |")
+            curves[name] = np.array([record["curve"]])
+        from agents.plots import plot_litter_overlay
+
+        plot_litter_overlay(curves, out / "study.png")
     text = "\n".join(lines) + "\n\n" + validation_table(out, variants, seeds)
     (out / "study.md").write_text(text)
     return text
@@ -144,7 +197,8 @@ def validation_table(out: Path, variants: list[str], seeds: list[int]) -> str:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="study directory (one run directory per variant and seed)")
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=[*VARIANTS, *FINALS],
+                        help="study variants (the cpu preset, the study schedule) or finalist presets (their own schedule)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at the same time")
     parser.add_argument("--report", action="store_true", help="only evaluate finished runs and print the table")

@@ -22,6 +22,13 @@ def test_train_command_starts_then_resumes_each_run(tmp_path):
     assert "--resume" in resumed and "--config" not in resumed
 
 
+def test_a_finalist_is_its_preset_on_its_own_schedule(tmp_path):
+    command = study.train_command(tmp_path, "cpu_value", 2)
+    assert command[command.index("--config") + 1] == "cpu_value"
+    assert [command[i + 1] for i, arg in enumerate(command) if arg == "--set"] == ["seed=2"]
+    assert command[command.index("--out") + 1] == str(tmp_path / "cpu_value_s2")
+
+
 def test_validation_table_lines_runs_up_by_env_steps(tmp_path):
     def record(steps, early, end):
         return json.dumps(dict(env_steps=steps, after_50=dict(mean=early), end=dict(mean=end)))
@@ -33,3 +40,22 @@ def test_validation_table_lines_runs_up_by_env_steps(tmp_path):
     assert "| global_s0 | 1.0 / 2.0 | 3.0 / 4.0 |" in table
     assert "| egocentric_s0 | – | 5.5 / 6.2 |" in table
     assert study.validation_table(tmp_path, ["ego_stagger"], [0]) == ""
+
+
+def test_report_means_over_seeds_with_the_baselines_and_a_plot(tmp_path):
+    """From cached evaluations: mean +- std over seeds per step, the baselines' rows, the overlay plot."""
+    curve = lambda scale: [scale * t / 400 for t in range(401)]
+    for seed, scale in [(0, 40.0), (1, 60.0)]:
+        path = tmp_path / f"cpu_value_s{seed}"
+        path.mkdir()
+        (path / "final_eval.json").write_text("{}")
+        litter = {str(t): curve(scale)[t] for t in study.STEPS}
+        (path / "study_eval.json").write_text(json.dumps(
+            dict(env_steps=720_000, updates=1000 + seed, minutes=90.0, litter=litter, curve=curve(scale))))
+    (tmp_path / "baselines.json").write_text(json.dumps(
+        {name: dict(litter={str(t): 1.0 for t in study.STEPS}, curve=curve(10.0)) for name in study.BASELINES}))
+    text = study.report(tmp_path, ["cpu_value", "ego_value"], [0, 1])
+    assert "| cpu_value | (preset cpu_value) | 2 | 3.1 ± 0.6 | 6.2 ± 1.2 | 12.5 ± 2.5 |" in text
+    assert "| 720000 | 1000 | 90 |" in text  # mean updates 1000.5 rounds to even
+    assert "| (baseline) planner | – | – | 1.0 |" in text and "ego_value" not in text.split("Validation")[0]
+    assert (tmp_path / "study.png").stat().st_size > 0 and (tmp_path / "study.md").read_text() == text
