@@ -76,7 +76,6 @@ class NoisyDense(nn.Module):
 
     features: int
     sigma0: float = 0.5
-    env_params: Any = None  # mapping_jax EnvParams: only the value channel reads it
 
     @nn.compact
     def __call__(self, x: Array, noise_key: Array | None = None) -> Array:

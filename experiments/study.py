@@ -8,7 +8,8 @@ and the study schedule (`SCHEDULE`, the same env-step budget for every
 variant); a finalist (`FINALS`) is a preset on its own full schedule:
 
     python -m experiments.study --out runs/final --variants cpu_value --seeds 0 1 2 --jobs 3
- Each (variant, seed) is one `experiments.train` run in
+
+Each (variant, seed) is one `experiments.train` run in
 `OUT/<variant>_s<seed>`: finished runs are skipped, interrupted ones resume
 bit for bit (`--resume`). `--jobs 2` trains two runs at a time.
 
