@@ -36,7 +36,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mapping_jax.litter import litter_prior
+from mapping_jax.litter import litter_prior, remaining_reward
 
 Array = jax.Array
 
@@ -170,7 +170,7 @@ def agent_cell(obs: Array) -> Array:
 def value_channel(obs: Array, params) -> Array:
     """(B, X+2, Y+2, 5) observations -> (B, X, Y) float32 reward each cell still pays, scaled to [0, 1].
 
-    The planner's `remaining_value`, read from the observation alone: the
+    `mapping_jax.litter.remaining_reward` (as the planner's `remaining_value`), read from the observation alone: the
     height channel gives the integer heights and with them the depth prior of
     the litter (`mapping_jax.litter.litter_prior`, the section-5 placement
     rule in expectation), the belief channel gives the log-odds l = 2 atanh(2b - 1).
@@ -187,8 +187,7 @@ def value_channel(obs: Array, params) -> Array:
     prior = jnp.clip(jax.vmap(lambda h: litter_prior(h, params))(heights), 1e-4, 1.0 - 1e-4)
     logodds = 2.0 * jnp.arctanh(jnp.clip(interior[..., 1], -1.0 + 1e-6, 1.0 - 1e-6))
     q = jax.nn.sigmoid(jnp.log(prior) - jnp.log1p(-prior) + logodds)
-    value = (jnp.where(logodds < params.litter_logodds, q, 0.0) / params.reward_l
-             + jnp.where(jnp.abs(logodds) < params.discovered_logodds, 1.0, 0.0) / params.reward_h)
+    value = remaining_reward(q, logodds >= params.litter_logodds, jnp.abs(logodds) >= params.discovered_logodds, params)
     return value / (1.0 / params.reward_l + 1.0 / params.reward_h)
 
 

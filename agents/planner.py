@@ -21,7 +21,7 @@ import numpy as np
 from agents.policies import Policy
 from mapping_jax.dynamics import action_table
 from mapping_jax.env import legal_action_mask, pick_legal
-from mapping_jax.litter import litter_prior
+from mapping_jax.litter import litter_prior, remaining_reward
 from mapping_jax.sensor import cast_rays
 from mapping_jax.types import EnvParams, EnvState
 
@@ -168,8 +168,7 @@ def path_rewards(state: EnvState, carry: PlannerCarry, offsets: chex.Array, para
 def remaining_value(state: EnvState, carry: PlannerCarry, params: EnvParams) -> chex.Array:
     """(X * Y,) float32 reward a cell still pays if fully mapped: q / l_reward (not in L) + 1 / h_reward (not in D)."""
     q = jax.nn.sigmoid(carry.prior_logodds + state.belief)
-    value = jnp.where(state.labelled, 0.0, q) / params.reward_l + jnp.where(state.discovered, 0.0, 1.0) / params.reward_h
-    return value.reshape(-1)
+    return remaining_reward(q, state.labelled, state.discovered, params).reshape(-1)
 
 
 def value_map(state: EnvState, carry: PlannerCarry, params: EnvParams) -> chex.Array:

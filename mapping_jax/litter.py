@@ -52,6 +52,16 @@ def place_litter(key: chex.PRNGKey, heights: chex.Array, params: EnvParams) -> c
     return mask.reshape(heights.shape)
 
 
+def remaining_reward(litter_probability: chex.Array, labelled: chex.Array, discovered: chex.Array,
+                     params: EnvParams) -> chex.Array:
+    """Reward a cell still pays if fully mapped (eq. 26-27): q / l_reward unless in L, plus 1 / h_reward unless in D.
+
+    litter_probability q = P(m = 1) of the cell; shapes broadcast.
+    """
+    return (jnp.where(labelled, 0.0, litter_probability) / params.reward_l
+            + jnp.where(discovered, 0.0, 1.0) / params.reward_h)
+
+
 def litter_prior(heights: chex.Array, params: EnvParams) -> chex.Array:
     """(X, Y) float32 prior probability that each cell holds litter, from its depth layer alone.
 
