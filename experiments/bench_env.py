@@ -13,12 +13,13 @@ the size of one EnvState plus one observation.
 
 from __future__ import annotations
 
-import argparse
-import time
+if __name__ == "__main__":  # before JAX starts: one XLA CPU device per core (not when imported)
+    from mapping_jax.parallel import cpu_devices_flag
 
-from mapping_jax.parallel import cpu_devices_flag
+    cpu_devices_flag()
 
-cpu_devices_flag()  # before JAX starts: one XLA device per core
+import argparse  # noqa: E402
+import time  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -29,6 +30,10 @@ from mapping_jax.maps import default_bank  # noqa: E402
 from mapping_jax.parallel import env_mesh, shard_over_envs  # noqa: E402
 from mapping_jax.reference import reference_step  # noqa: E402
 from mapping_jax.types import EnvParams  # noqa: E402
+
+
+reset_batch = jax.jit(jax.vmap(env.reset, in_axes=(0, None, None)), static_argnums=1)  # compiled once per shape
+draw_noises = jax.jit(jax.vmap(env.draw_noise, in_axes=(0, None)), static_argnums=1)
 
 
 def make_rollout(params: EnvParams, n_steps: int, with_obs: bool, mesh):
@@ -53,7 +58,7 @@ def bench_jax(params: EnvParams, maps, batch: int, n_steps: int, with_obs: bool,
     n_dev = mesh.size if batch % mesh.size == 0 else 1
     mesh = mesh if n_dev == mesh.size else env_mesh(1)
     keys = jax.random.split(jax.random.key(0), batch)
-    _, states = jax.jit(jax.vmap(env.reset, in_axes=(0, None, None)), static_argnums=1)(keys, params, maps)
+    _, states = reset_batch(keys, params, maps)
     rollout = make_rollout(params, n_steps, with_obs, mesh)
     jax.block_until_ready(rollout(states, keys))  # compile and warm up
     start = time.perf_counter()
@@ -62,10 +67,11 @@ def bench_jax(params: EnvParams, maps, batch: int, n_steps: int, with_obs: bool,
 
 
 def bench_numpy(params: EnvParams, maps, n_steps: int) -> float:
-    _, state = env.reset(jax.random.key(0), params, maps)
-    state = jax.tree.map(np.asarray, state)
+    _, states = reset_batch(jax.random.key(0)[None], params, maps)  # the batch-1 reset of bench_jax, compiled once
+    state = jax.tree.map(lambda x: np.asarray(x[0]), states)
     rng = np.random.default_rng(0)
-    noises = [jax.tree.map(np.asarray, env.draw_noise(k, params)) for k in jax.random.split(jax.random.key(2), n_steps)]
+    drawn = jax.tree.map(np.asarray, draw_noises(jax.random.split(jax.random.key(2), n_steps), params))
+    noises = [jax.tree.map(lambda x, i=i: x[i], drawn) for i in range(n_steps)]
     start = time.perf_counter()
     for noise in noises:
         state, *_ = reference_step(state, int(rng.integers(params.n_actions)), noise, params)

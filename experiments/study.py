@@ -22,7 +22,12 @@ variant the litter found after 25 / 50 / 100 / 200 / 350 / 400 steps as mean
 equal wall-clock too), then the lawn mower, greedy information gain and the
 planner on the same maps, litter and noise (`OUT/baselines.json`); and
 `OUT/study.png`: every variant's mean curve with its min-max band over seeds,
-and the baselines' mean curves.
+and the baselines' mean curves; the curves behind the plot (litter found at
+steps 0..400, one list per seed) in `OUT/study_curves.json`.
+
+`--ppo RUN ...` adds PPO runs of `experiments.train_ppo` (their own
+evaluation with the same protocol, `RUN/eval/metrics.json`) to the table and
+the plot: one row per network and PPO policy, mean +- std over the runs given.
 """
 
 from __future__ import annotations
@@ -75,18 +80,17 @@ def finished(path: Path) -> bool:
     return (path / "final_eval.json").exists()
 
 
-def train_all(out: Path, variants: list[str], seeds: list[int], jobs: int) -> None:
-    """Train every unfinished (variant, seed), `jobs` at a time; logs in `<run>.log`."""
-    pending = [(v, s) for v in variants for s in seeds if not finished(run_dir(out, v, s))]
+def train_all(commands: dict[Path, list[str]], jobs: int) -> None:
+    """Run every unfinished run's command ({run directory: command}), `jobs` at a time; logs in `<run>.log`."""
+    pending = [(path, command) for path, command in commands.items() if not finished(path)]
     running: list[subprocess.Popen] = []
-    out.mkdir(parents=True, exist_ok=True)
     while pending or running:
         running = [p for p in running if p.poll() is None]
         while pending and len(running) < jobs:
-            variant, seed = pending.pop(0)
-            command = train_command(out, variant, seed)
+            path, command = pending.pop(0)
             print(" ".join(command[1:]), flush=True)
-            with open(run_dir(out, variant, seed).with_suffix(".log"), "a") as log:  # the child keeps its copy
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with open(path.with_suffix(".log"), "a") as log:  # the child keeps its copy
                 running.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT))
         time.sleep(5)
 
@@ -141,8 +145,26 @@ def baseline_curves(out: Path, run: Path) -> dict[str, dict]:
     return records
 
 
-def report(out: Path, variants: list[str], seeds: list[int]) -> str:
-    """Markdown table, one row per variant: mean +- std over its finished seeds."""
+def ppo_runs(paths: list[Path]) -> dict[str, dict]:
+    """{"PPO <network>, <policy>": {curves (runs, T + 1), env_steps, minutes}} of `experiments.train_ppo` runs."""
+    groups: dict[str, dict] = {}
+    for path in paths:
+        network = json.loads((path / "config.json").read_text())["network"]
+        summary = json.loads((path / "summary.json").read_text())
+        for agent, record in json.loads((path / "eval" / "metrics.json").read_text())["agents"].items():
+            group = groups.setdefault(f"PPO {network}, {agent}", dict(curves=[], env_steps=[], minutes=[]))
+            group["curves"].append(record["curve_mean"])
+            group["env_steps"].append(summary["env_steps"])
+            group["minutes"].append(summary["train_seconds"] / 60.0)
+    return {name: {**g, "curves": np.array(g["curves"])} for name, g in groups.items()}
+
+
+def _mean_std(values) -> str:
+    return f"{np.mean(values):.1f} ± {np.std(values):.1f}"
+
+
+def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = ()) -> str:
+    """Markdown table, one row per variant and PPO group: mean +- std over its finished seeds / runs."""
     header = ("| variant | overrides | seeds | " + " | ".join(f"@{t}" for t in STEPS)
               + " | env steps | updates | train min |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
@@ -154,22 +176,26 @@ def report(out: Path, variants: list[str], seeds: list[int]) -> str:
             continue
         first_run = first_run or paths[0]
         curves[f"{variant} ({len(runs)} seeds)"] = np.array([r["curve"] for r in runs])
-        cells = []
-        for t in STEPS:
-            values = np.array([r["litter"][str(t)] for r in runs])
-            cells.append(f"{values.mean():.1f} ± {values.std():.1f}")
+        cells = [_mean_std([r["litter"][str(t)] for r in runs]) for t in STEPS]
         mean = lambda key: np.mean([r[key] for r in runs])
         overrides = f"(preset {variant})" if variant in FINALS else " ".join(VARIANTS[variant]) or "(cpu preset)"
         lines.append(f"| {variant} | {overrides} | {len(runs)} | "
                      + " | ".join(cells) + f" | {mean('env_steps'):.0f} | {mean('updates'):.0f} | {mean('minutes'):.0f} |")
+    for name, group in ppo_runs(list(ppo)).items():
+        curves[f"{name} ({len(group['curves'])} seeds)"] = group["curves"]
+        lines.append(f"| {name} | (experiments.train_ppo) | {len(group['curves'])} | "
+                     + " | ".join(_mean_std(group["curves"][:, t]) for t in STEPS)
+                     + f" | {np.mean(group['env_steps']):.0f} | – | {np.mean(group['minutes']):.0f} |")
     if first_run is not None:
         for name, record in baseline_curves(out, first_run).items():
             lines.append(f"| (baseline) {name} | – | – | " + " | ".join(f"{record['litter'][str(t)]:.1f}" for t in STEPS)
                          + " | – | – | – |")
             curves[name] = np.array([record["curve"]])
+    if curves:
         from agents.plots import plot_litter_overlay
 
         plot_litter_overlay(curves, out / "study.png")
+        (out / "study_curves.json").write_text(json.dumps({name: c.round(3).tolist() for name, c in curves.items()}))
     text = "\n".join(lines) + "\n\n" + validation_table(out, variants, seeds)
     (out / "study.md").write_text(text)
     return text
@@ -203,13 +229,18 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at the same time")
     parser.add_argument("--report", action="store_true", help="only evaluate finished runs and print the table")
+    parser.add_argument("--ppo", nargs="+", type=Path, default=[], metavar="RUN",
+                        help="experiments.train_ppo run directories to add to the table and the plot")
     args = parser.parse_args(argv)
     if args.jobs < 1:
         exit_with_error(f"--jobs must be >= 1, got {args.jobs}")
     out = Path(args.out)
     if not args.report:
-        train_all(out, args.variants, args.seeds, args.jobs)
-    print(report(out, args.variants, args.seeds), end="")
+        train_all({run_dir(out, v, s): train_command(out, v, s) for v in args.variants for s in args.seeds}, args.jobs)
+    missing = [str(path) for path in args.ppo if not (path / "summary.json").exists()]
+    if missing:
+        exit_with_error(f"--ppo: not a finished experiments.train_ppo run (no summary.json): {', '.join(missing)}")
+    print(report(out, args.variants, args.seeds, args.ppo), end="")
 
 
 if __name__ == "__main__":

@@ -163,13 +163,12 @@ def test_rank_scheme_reranks_every_rank_every_updates():
     assert len(np.unique(leaves[leaves > 0])) > 10, "a re-rank gave distinct ranks"
 
 
-def test_staggered_starts_truncate_the_first_episodes_at_different_times():
+def test_staggered_starts_truncate_the_first_episodes_at_different_times(trained):
     config, fns = small_fns("stagger_starts=true", "num_envs=8", "env_steps_per_update=8")
     ts = fns.init(jax.random.PRNGKey(3))
     elapsed = np.asarray(ts.env_state.step)
     assert elapsed.min() >= 0 and elapsed.max() < 30 and len(set(elapsed.tolist())) > 3
-    assert not np.asarray(small_fns("num_envs=8", "env_steps_per_update=8")[1].init(
-        jax.random.PRNGKey(3)).env_state.step).any()  # off: every env starts a fresh episode
+    assert not np.asarray(trained[1].init(jax.random.PRNGKey(3)).env_state.step).any()  # off: all start fresh
     for _ in range(30):
         ts, _ = fns.act_block(ts)
     rows = ts.replay.rows

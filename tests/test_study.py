@@ -59,3 +59,22 @@ def test_report_means_over_seeds_with_the_baselines_and_a_plot(tmp_path):
     assert "| 720000 | 1000 | 90 |" in text  # mean updates 1000.5 rounds to even
     assert "| (baseline) planner | – | – | 1.0 |" in text and "ego_value" not in text.split("Validation")[0]
     assert (tmp_path / "study.png").stat().st_size > 0 and (tmp_path / "study.md").read_text() == text
+    saved = json.loads((tmp_path / "study_curves.json").read_text())
+    assert saved["cpu_value (2 seeds)"][1][400] == 60.0 and len(saved["planner"]) == 1
+
+
+def test_report_adds_ppo_runs_grouped_by_network_and_policy(tmp_path):
+    """PPO rows from experiments.train_ppo run directories: mean +- std over runs at each step."""
+    for seed, scale in [(0, 20.0), (1, 30.0)]:
+        path = tmp_path / f"ppo_s{seed}"
+        (path / "eval").mkdir(parents=True)
+        (path / "config.json").write_text(json.dumps(dict(network="mlp", seed=seed)))
+        (path / "summary.json").write_text(json.dumps(dict(env_steps=4_000_000 + seed, train_seconds=5880.0)))
+        agents = {name: dict(curve_mean=[factor * scale * t / 400 for t in range(401)])
+                  for name, factor in [("ppo", 1.0), ("ppo greedy", 2.0)]}
+        (path / "eval" / "metrics.json").write_text(json.dumps(dict(agents=agents)))
+    text = study.report(tmp_path, [], [0], [tmp_path / "ppo_s0", tmp_path / "ppo_s1"])
+    assert "| PPO mlp, ppo | (experiments.train_ppo) | 2 | 1.6 ± 0.3 | 3.1 ± 0.6 |" in text
+    assert "| PPO mlp, ppo greedy | (experiments.train_ppo) | 2 | 3.1 ± 0.6 |" in text
+    assert "| 50.0 ± 10.0 | 4000000 | – | 98 |" in text  # ppo greedy at step 400, mean env steps, minutes
+    assert (tmp_path / "study.png").stat().st_size > 0
