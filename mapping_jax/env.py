@@ -248,10 +248,19 @@ def step_auto_reset(
     info["final_observation"] and info["final_state"] (gymnax convention).
     """
     validate_source(maps, params)
+    return auto_reset(step, reset, observe, key, state, action, params, maps)
+
+
+def auto_reset(step_fn, reset_fn, observe_fn, key, state, action, params, source):
+    """`step_fn`, and a fresh episode (`reset_fn(key, params, source)`) where this one ended.
+
+    For any env with this module's functional signatures (the gridworld too);
+    the finished episode's last observation and state go to info["final_observation"], info["final_state"].
+    """
     key_step, key_reset = jax.random.split(key)
-    obs, next_state, reward, terminated, truncated, info = step(key_step, state, action, params)
-    _, reset_state = reset(key_reset, params, maps)
+    obs, next_state, reward, terminated, truncated, info = step_fn(key_step, state, action, params)
+    _, reset_state = reset_fn(key_reset, params, source)
     done = terminated | truncated
     info = {**info, "final_observation": obs, "final_state": next_state}
     next_state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, next_state)
-    return observe(next_state, params), next_state, reward, terminated, truncated, info
+    return observe_fn(next_state, params), next_state, reward, terminated, truncated, info

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from mapping_jax.env import pick_legal
+from mapping_jax.env import auto_reset, pick_legal
 
 MOVES = np.array([[-1, 0], [1, 0], [0, -1], [0, 1]], np.int32)  # up, down, left, right (row, column)
 MAX_VISITS = 30  # visits are counted up to here: 0.2^30 ~ 1e-21 is "no entropy left"
@@ -208,10 +208,4 @@ def step(key: chex.PRNGKey, state: GridState, action: chex.Array, params: GridPa
 
 def step_auto_reset(key: chex.PRNGKey, state: GridState, action: chex.Array, params: GridParams, bank: chex.Array):
     """`step`, and a fresh episode from `bank` where this one ended (as `mapping_jax.env.step_auto_reset`)."""
-    key_step, key_reset = jax.random.split(key)
-    obs, next_state, reward, terminated, truncated, info = step(key_step, state, action, params)
-    _, reset_state = reset(key_reset, params, bank)
-    done = terminated | truncated
-    info = {**info, "final_observation": obs, "final_state": next_state}
-    next_state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, next_state)
-    return observe(next_state, params), next_state, reward, terminated, truncated, info
+    return auto_reset(step, reset, observe, key, state, action, params, bank)
