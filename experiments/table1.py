@@ -104,7 +104,7 @@ def lawnmower(row: Row) -> dict:
     from agents.presets import get_config
     from agents.runs import training_maps
 
-    config = get_config("dddqn_small" if row.map == "small" else "cpu")
+    config = get_config("dddqn_small" if row.map == "small" else "rainbow_large")  # the paper's env of that map
     _, validation = training_maps(config)
     params = config.env.eval_params()
     results = evaluate(builtin_policy("lawnmower", params), params, validation, episodes=40, seed=0)
