@@ -191,6 +191,7 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
             lines.append(f"| (baseline) {name} | – | – | " + " | ".join(f"{record['litter'][str(t)]:.1f}" for t in STEPS)
                          + " | – | – | – |")
             curves[name] = np.array([record["curve"]])
+    out.mkdir(parents=True, exist_ok=True)
     if curves:
         from agents.plots import plot_litter_overlay
 
@@ -234,12 +235,12 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.jobs < 1:
         exit_with_error(f"--jobs must be >= 1, got {args.jobs}")
-    out = Path(args.out)
-    if not args.report:
-        train_all({run_dir(out, v, s): train_command(out, v, s) for v in args.variants for s in args.seeds}, args.jobs)
     missing = [str(path) for path in args.ppo if not (path / "summary.json").exists()]
     if missing:
         exit_with_error(f"--ppo: not a finished experiments.train_ppo run (no summary.json): {', '.join(missing)}")
+    out = Path(args.out)
+    if not args.report:
+        train_all({run_dir(out, v, s): train_command(out, v, s) for v in args.variants for s in args.seeds}, args.jobs)
     print(report(out, args.variants, args.seeds, args.ppo), end="")
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from agents.overrides import apply_overrides
 from agents.presets import get_config
 from experiments import study
@@ -78,3 +80,10 @@ def test_report_adds_ppo_runs_grouped_by_network_and_policy(tmp_path):
     assert "| PPO mlp, ppo greedy | (experiments.train_ppo) | 2 | 3.1 ± 0.6 |" in text
     assert "| 50.0 ± 10.0 | 4000000 | – | 98 |" in text  # ppo greedy at step 400, mean env steps, minutes
     assert (tmp_path / "study.png").stat().st_size > 0
+
+
+def test_ppo_runs_that_did_not_finish_are_refused_before_anything_runs(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        study.main(["--out", str(tmp_path / "study"), "--variants", "cpu_value", "--ppo", str(tmp_path / "nope")])
+    assert "--ppo: not a finished experiments.train_ppo run (no summary.json)" in capsys.readouterr().err
+    assert not (tmp_path / "study").exists()
