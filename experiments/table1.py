@@ -42,7 +42,6 @@ class Row(NamedTuple):
     name: str  # the paper's row name (Table 1), or ours
     preset: str | None  # None: the lawn mower
     sets: tuple[str, ...] = ()  # overrides on top of the preset
-    scaled: bool = True  # the schedule scaled to --env-steps (the paper's rows) or the preset's own (ours)
 
 
 ROWS = (
@@ -55,7 +54,7 @@ ROWS = (
     Row("large", "Deep Rainbow l=1 h=100", "rainbow_large_h100"),
     Row("large", "Shallow Rainbow l=1 h=100", "rainbow_large_shallow"),
     Row("large", "Deep Rainbow l=1 h=25 collision-free", "rainbow_large_collision_free"),
-    Row("large", "ours: cpu_value", "cpu_value", scaled=False),
+    Row("large", "ours: cpu_value", "cpu_value"),  # not in PAPER: trained on its own schedule
 )
 
 # The paper's Table 1: litter after 50 steps and at the end of the episode (of 63).
@@ -93,7 +92,8 @@ def train_command(out: Path, row: Row, seed: int, env_steps: int) -> list[str]:
     command = [sys.executable, "-m", "experiments.train", "--out", str(path), "--no-progress"]
     if (path / "config.json").exists():
         return command + ["--resume"]
-    sets = [f"seed={seed}", *row.sets, *(budget_sets(env_steps) if row.scaled else ())]
+    paper_row = (row.map, row.name) in PAPER  # the paper's schedule scaled to the budget; ours keeps its own
+    sets = [f"seed={seed}", *row.sets, *(budget_sets(env_steps) if paper_row else ())]
     return command + ["--config", row.preset] + [arg for s in sets for arg in ("--set", s)]
 
 

@@ -17,12 +17,12 @@ def sets_of(command: list[str]) -> list[str]:
 
 def test_every_paper_row_has_the_papers_numbers_and_a_valid_command_on_the_budget(tmp_path):
     learned = [row for row in table1.ROWS if row.preset is not None]
-    assert {(r.map, r.name) for r in table1.ROWS if r.scaled} == set(table1.PAPER)
+    assert {(r.map, r.name) for r in table1.ROWS} == set(table1.PAPER) | {("large", "ours: cpu_value")}
     for row in learned:
         command = table1.train_command(tmp_path, row, 1, env_steps=400_000)
         config = apply_overrides(get_config(command[command.index("--config") + 1]), sets_of(command))
         assert config.seed == 1 and config.env.preset == row.map
-        if row.scaled:  # the paper's 10M / 5M / 50k schedule scaled to 400k
+        if (row.map, row.name) in table1.PAPER:  # the paper's 10M / 5M / 50k schedule scaled to 400k
             assert config.schedule.total_env_steps == 400_000 and config.exploration.off_step == 200_000
             assert config.exploration.decay_steps == 200_000 and config.schedule.learning_starts == 2_000
             assert config.optimiser == get_config(row.preset).optimiser  # the paper's hyper-parameters
