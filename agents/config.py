@@ -33,7 +33,7 @@ from typing import Any, Literal, Optional
 
 from mapping_jax.types import EnvParams
 
-INF_OK = {"allow_inf": True}  # field metadata: math.inf is a meaningful value (e.g. reward_h)
+INF_OK = {"allow_inf": True}  # field metadata: math.inf is a meaningful value (e.g. entropy_divisor)
 
 
 # ---------------------------------------------------------------------------
@@ -111,8 +111,8 @@ class EnvConfig(_Part):
 
     kind: Literal["mapping", "coverage"] = "mapping"
     preset: Literal["small", "large"] = "large"
-    reward_l: float = 1.0  # l of eq. 26 (a divisor: R_L = new litter cells / l)
-    reward_h: float = dataclasses.field(default=25.0, metadata=INF_OK)  # h of eq. 27; inf = no entropy reward
+    litter_divisor: float = 1.0  # l of eq. 26 (a divisor: R_L = new litter cells / l)
+    entropy_divisor: float = dataclasses.field(default=25.0, metadata=INF_OK)  # h of eq. 27; inf = no entropy reward
     max_steps: Optional[int] = None  # episode length; None = the preset's (400 large, 800 small; 100 coverage)
     collision_free: bool = True  # forbid illegal actions, store them as terminal r = -1 (Figure 9)
     train_start: Literal["random", "centre"] = "random"
@@ -123,8 +123,8 @@ class EnvConfig(_Part):
 
     def rules(self):
         return [
-            (self.reward_l > 0, f"reward_l must be > 0, got {self.reward_l}"),
-            (self.reward_h > 0, f"reward_h must be > 0 (inf = no entropy reward), got {self.reward_h}"),
+            (self.litter_divisor > 0, f"litter_divisor must be > 0, got {self.litter_divisor}"),
+            (self.entropy_divisor > 0, f"entropy_divisor must be > 0 (inf = no entropy reward), got {self.entropy_divisor}"),
             (self.max_steps is None or self.max_steps >= 1, f"max_steps must be >= 1 (None = preset), got {self.max_steps}"),
             (self.belief_clip > 0, f"belief_clip must be > 0, got {self.belief_clip}"),
             (self.generated_maps >= 0, f"generated_maps must be >= 0, got {self.generated_maps}"),
@@ -133,8 +133,8 @@ class EnvConfig(_Part):
     def params(self) -> EnvParams:
         """The mapping env's EnvParams: the preset with these rewards, horizon and collision mode."""
         overrides: dict[str, Any] = dict(
-            reward_l=self.reward_l,
-            reward_h=self.reward_h,
+            litter_divisor=self.litter_divisor,
+            entropy_divisor=self.entropy_divisor,
             collision_mode="forbid" if self.collision_free else "terminate",
             start=self.train_start,
         )
@@ -375,7 +375,7 @@ class TrainConfig:
         problems = [f"unknown TrainConfig field(s): {', '.join(unknown)}"] if unknown else []
         parts = {}
         for part, part_cls in PARTS.items():
-            fields = dict(data.get(part, {}))
+            fields = {RENAMED.get((part, name), name): value for name, value in data.get(part, {}).items()}
             known = {f.name for f in dataclasses.fields(part_cls)}
             bad = sorted(set(fields) - known)
             if bad:
@@ -400,7 +400,7 @@ class TrainConfig:
 
 # old flat name -> (part, new name)
 LEGACY_FIELDS: dict[str, tuple[str, str]] = {
-    "env_preset": ("env", "preset"), "reward_l": ("env", "reward_l"), "reward_h": ("env", "reward_h"),
+    "env_preset": ("env", "preset"), "reward_l": ("env", "litter_divisor"), "reward_h": ("env", "entropy_divisor"),
     "max_steps": ("env", "max_steps"), "collision_free": ("env", "collision_free"),
     "train_start": ("env", "train_start"), "belief_dtype": ("env", "belief_dtype"),
     "belief_clip": ("env", "belief_clip"), "generated_maps": ("env", "generated_maps"),
@@ -425,6 +425,8 @@ LEGACY_FIELDS: dict[str, tuple[str, str]] = {
     "exploration_off_step": ("exploration", "off_step"),
     "noisy_acting_off_with_exploration": ("exploration", "noisy_acting_off"),
 }
+# Fields of grouped configs renamed since: (part, old name) -> new name.
+RENAMED: dict[tuple[str, str], str] = {("env", "reward_l"): "litter_divisor", ("env", "reward_h"): "entropy_divisor"}
 # Old fields where 0 meant "off" / "the preset's": None now.
 LEGACY_ZERO_IS_NONE = {"max_steps", "max_grad_norm", "huber_delta", "theta0", "exploration_off_step",
                         "eval_every_env_steps", "checkpoint_every_chunks"}

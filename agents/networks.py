@@ -188,7 +188,7 @@ def value_channel(obs: Array, params) -> Array:
     logodds = 2.0 * jnp.arctanh(jnp.clip(interior[..., 1], -1.0 + 1e-6, 1.0 - 1e-6))
     q = jax.nn.sigmoid(jnp.log(prior) - jnp.log1p(-prior) + logodds)
     value = remaining_reward(q, logodds >= params.litter_logodds, jnp.abs(logodds) >= params.discovered_logodds, params)
-    return value / (1.0 / params.reward_l + 1.0 / params.reward_h)
+    return value / (1.0 / params.litter_divisor + 1.0 / params.entropy_divisor)
 
 
 def egocentric_view(obs: Array, extra: Array | None = None) -> Array:

@@ -82,8 +82,8 @@ def expected_cell_reward(
         jnp.abs(l - evidence) >= params.discovered_logodds
     )
     return (
-        jnp.where(labelled, 0.0, p_litter) / params.reward_l
-        + jnp.where(discovered, 0.0, p_found) / params.reward_h
+        jnp.where(labelled, 0.0, p_litter) / params.litter_divisor
+        + jnp.where(discovered, 0.0, p_found) / params.entropy_divisor
     ).astype(jnp.float32)
 
 

@@ -28,7 +28,7 @@ _PAPER_REPLAY = ReplayConfig(buffer_size=1_500_000, batch_size=32, scheme="rank"
 _PAPER_SCHEDULE = ScheduleConfig(num_envs=8, total_env_steps=10_000_000, learning_starts=50_000,
                                  env_steps_per_update=4)
 _PAPER_RAINBOW = TrainConfig(
-    env=EnvConfig(preset="large", reward_l=1.0, reward_h=25.0, collision_free=False),
+    env=EnvConfig(preset="large", litter_divisor=1.0, entropy_divisor=25.0, collision_free=False),
     network=NetworkConfig(algorithm="rainbow", torso="deep"),
     optimiser=OptimiserConfig(lr=1e-6, target_update_period=8000),
     replay=_PAPER_REPLAY,
@@ -38,13 +38,13 @@ _PAPER_RAINBOW = TrainConfig(
 
 
 def _with(config: TrainConfig, **parts: dict[str, Any]) -> TrainConfig:
-    """`config` with some fields of some parts replaced: _with(c, env=dict(reward_h=10.0))."""
+    """`config` with some fields of some parts replaced: _with(c, env=dict(entropy_divisor=10.0))."""
     return dataclasses.replace(config, **{p: dataclasses.replace(getattr(config, p), **f) for p, f in parts.items()})
 
 
 # Learns fast on a 2-core CPU: large env, collision-free, shallow torso, many envs, big lr.
 _CPU = TrainConfig(
-    env=EnvConfig(preset="large", reward_l=1.0, reward_h=25.0, collision_free=True),
+    env=EnvConfig(preset="large", litter_divisor=1.0, entropy_divisor=25.0, collision_free=True),
     network=NetworkConfig(algorithm="rainbow", torso="shallow", v_min=-5.0, v_max=35.0),
     optimiser=OptimiserConfig(lr=2.5e-4, adam_eps=1.5e-4, target_update_period=1000),
     replay=ReplayConfig(buffer_size=160_000, batch_size=64, n_step=3, gamma=0.97),
@@ -58,7 +58,7 @@ PRESETS: dict[str, TrainConfig] = {
     # Section 5.1: DDDQN on the small map, l = 10, h = 100, Adam 1e-7, 800 steps, exploration never off.
     "dddqn_small": _with(
         _PAPER_RAINBOW,
-        env=dict(preset="small", reward_l=10.0, reward_h=100.0),
+        env=dict(preset="small", litter_divisor=10.0, entropy_divisor=100.0),
         network=dict(algorithm="dddqn", torso="shallow"),
         optimiser=dict(lr=1e-7),
         replay=dict(n_step=1, priority="q_normalised"),
@@ -66,10 +66,10 @@ PRESETS: dict[str, TrainConfig] = {
     ),
     # Section 5.2 / Table 1 (large map, l = 1). The base run is h = 25 with collisions terminal.
     "rainbow_large": _PAPER_RAINBOW,
-    "rainbow_large_no_entropy": _with(_PAPER_RAINBOW, env=dict(reward_h=math.inf)),
-    "rainbow_large_h10": _with(_PAPER_RAINBOW, env=dict(reward_h=10.0)),
-    "rainbow_large_h100": _with(_PAPER_RAINBOW, env=dict(reward_h=100.0)),
-    "rainbow_large_shallow": _with(_PAPER_RAINBOW, env=dict(reward_h=100.0), network=dict(torso="shallow")),
+    "rainbow_large_no_entropy": _with(_PAPER_RAINBOW, env=dict(entropy_divisor=math.inf)),
+    "rainbow_large_h10": _with(_PAPER_RAINBOW, env=dict(entropy_divisor=10.0)),
+    "rainbow_large_h100": _with(_PAPER_RAINBOW, env=dict(entropy_divisor=100.0)),
+    "rainbow_large_shallow": _with(_PAPER_RAINBOW, env=dict(entropy_divisor=100.0), network=dict(torso="shallow")),
     "rainbow_large_collision_free": _with(_PAPER_RAINBOW, env=dict(collision_free=True)),
     "cpu": _CPU,
     # The learning study's best setting so far (experiments/study.py): the network sees an

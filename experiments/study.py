@@ -126,21 +126,26 @@ def run_curve(path: Path) -> dict:
     return record
 
 
+def baselines(config, names=BASELINES) -> dict:
+    """{name: agents.evaluation.Results} of the built-in agents `names` on `config`'s validation maps
+    (README protocol: 40 episodes, seed 0, no oscillation breaker)."""
+    from agents.evaluation import evaluate
+    from agents.policies import builtin_policy
+    from agents.runs import training_maps
+
+    _, validation = training_maps(config)
+    params = config.env.eval_params()
+    return {name: evaluate(builtin_policy(name, params), params, validation, episodes=40, seed=0) for name in names}
+
+
 def baseline_curves(out: Path, run: Path) -> dict[str, dict]:
-    """The non-learned agents (`BASELINES`) on the same maps, litter and noise as `run`'s evaluation
-    (README protocol, no oscillation breaker), cached in OUT/baselines.json."""
+    """`baselines` on the same maps, litter and noise as `run`'s evaluation, cached in OUT/baselines.json."""
     cache = out / "baselines.json"
     if cache.exists():
         return json.loads(cache.read_text())
-    from agents.evaluation import evaluate
-    from agents.policies import builtin_policy
-    from agents.runs import load_config, training_maps
+    from agents.runs import load_config
 
-    config = load_config(run)
-    _, validation = training_maps(config)
-    params = config.env.eval_params()
-    records = {name: _litter(evaluate(builtin_policy(name, params), params, validation, episodes=40, seed=0))
-               for name in BASELINES}
+    records = {name: _litter(results) for name, results in baselines(load_config(run)).items()}
     cache.write_text(json.dumps(records))
     return records
 

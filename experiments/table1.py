@@ -33,7 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from experiments.study import finished, run_curve, train_all
+from experiments.study import baselines, finished, run_curve, train_all
 from mapping_jax.cli import exit_with_error
 
 
@@ -99,16 +99,11 @@ def train_command(out: Path, row: Row, seed: int, env_steps: int) -> list[str]:
 
 def lawnmower(row: Row) -> dict:
     """The lawn mower's litter found after 50 steps and at the end on the row's map (cached per map)."""
-    from agents.evaluation import evaluate
-    from agents.policies import builtin_policy
     from agents.presets import get_config
-    from agents.runs import training_maps
 
     config = get_config("dddqn_small" if row.map == "small" else "rainbow_large")  # the paper's env of that map
-    _, validation = training_maps(config)
-    params = config.env.eval_params()
-    results = evaluate(builtin_policy("lawnmower", params), params, validation, episodes=40, seed=0)
-    return dict(after_50=results.row(50)["mean"], end=results.row(params.max_steps)["mean"])
+    results = baselines(config, ["lawnmower"])["lawnmower"]
+    return dict(after_50=results.row(50)["mean"], end=results.row(config.env.eval_params().max_steps)["mean"])
 
 
 def report(out: Path, rows: list[Row], seeds: list[int]) -> str:

@@ -189,8 +189,8 @@ def step_with_noise(
 
     labelled = state.labelled.reshape(-1).at[cells].max(newly_labelled, mode="drop")
     discovered = state.discovered.reshape(-1).at[cells].max(newly_discovered, mode="drop")
-    reward_litter = jnp.sum(newly_labelled) / params.reward_l
-    reward_entropy = jnp.sum(newly_discovered) / params.reward_h
+    reward_litter = jnp.sum(newly_labelled) / params.litter_divisor
+    reward_entropy = jnp.sum(newly_discovered) / params.entropy_divisor
     reward = (reward_litter + reward_entropy + penalty).astype(jnp.float32)
 
     step_count = state.step + 1

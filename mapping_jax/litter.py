@@ -58,8 +58,8 @@ def remaining_reward(litter_probability: chex.Array, labelled: chex.Array, disco
 
     litter_probability q = P(m = 1) of the cell; shapes broadcast.
     """
-    return (jnp.where(labelled, 0.0, litter_probability) / params.reward_l
-            + jnp.where(discovered, 0.0, 1.0) / params.reward_h)
+    return (jnp.where(labelled, 0.0, litter_probability) / params.litter_divisor
+            + jnp.where(discovered, 0.0, 1.0) / params.entropy_divisor)
 
 
 def litter_prior(heights: chex.Array, params: EnvParams) -> chex.Array:

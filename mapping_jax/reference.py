@@ -128,7 +128,7 @@ def reference_step(state: EnvState, action: int, noise: StepNoise, params: EnvPa
             new_discovered += 1
         entropy_sum += _entropy(float(belief[i, j])) - _entropy(float(old[i, j]))
 
-    reward = new_labelled / params.reward_l + new_discovered / params.reward_h + penalty
+    reward = new_labelled / params.litter_divisor + new_discovered / params.entropy_divisor + penalty
     step_count = int(state.step) + 1
     history = np.concatenate([position[None], np.asarray(state.position_history)[:-1]])
     new_state = state.replace(

@@ -126,8 +126,8 @@ def _problems(p: "EnvParams") -> list[str]:
     choice("start", ("random", "centre"))
     integer("max_steps", 1)
     numbers("litter_layer_probability", lambda v: _in(v, 0.0, 1.0, low_open=False), "[0, 1]")
-    real("reward_l", lambda v: v > 0, "(0, inf] (inf switches the term off)")
-    real("reward_h", lambda v: v > 0, "(0, inf] (inf switches the term off)")
+    real("litter_divisor", lambda v: v > 0, "(0, inf] (inf switches the term off)")
+    real("entropy_divisor", lambda v: v > 0, "(0, inf] (inf switches the term off)")
     real("collision_penalty", lambda v: _in(v, -math.inf, 0.0), "(-inf, 0] (a penalty, finite)")
     real("belief_threshold", lambda v: _in(v, 0.5, 1.0, high_open=True), "(0.5, 1)")
     real("entropy_threshold", lambda v: _in(v, 0.0, math.log(2.0), high_open=True), "(0, log 2)")
@@ -157,8 +157,8 @@ class EnvParams:
     max_steps: int = 400  # truncation horizon
     litter_count: int = 63
     litter_layer_probability: tuple[float, ...] = (0.60, 0.43, 0.30, 0.21, 0.14, 0.10, 0.07)
-    reward_l: float = 1.0  # l in eq. 26
-    reward_h: float = 25.0  # h in eq. 27; math.inf switches the entropy reward off
+    litter_divisor: float = 1.0  # l in eq. 26: R_L = newly labelled litter cells / l
+    entropy_divisor: float = 25.0  # h in eq. 27: R_H = newly discovered cells / h; math.inf switches it off
     collision_penalty: float = -1.0  # R_C in eq. 28
     collision_mode: CollisionMode = "forbid"
     start: StartMode = "random"  # where reset puts the agent (at `altitude`)
@@ -184,8 +184,8 @@ class EnvParams:
             ray_accuracy=(0.83, 0.9, 0.95, 0.9, 0.83),
             action_set="planar4",
             max_steps=800,
-            reward_l=10.0,
-            reward_h=100.0,
+            litter_divisor=10.0,
+            entropy_divisor=100.0,
         )
         return cls(**{**base, **overrides})
 
@@ -197,8 +197,8 @@ class EnvParams:
             ray_accuracy=(0.9, 0.95, 0.9),
             action_set="planar8",
             max_steps=400,
-            reward_l=1.0,
-            reward_h=25.0,
+            litter_divisor=1.0,
+            entropy_divisor=25.0,
         )
         return cls(**{**base, **overrides})
 

@@ -26,18 +26,18 @@ def test_presets_are_valid_and_round_trip_through_json(name):
 
 def test_paper_presets_match_reference():
     small = get_config("dddqn_small")
-    assert (small.network.algorithm, small.env.preset, small.env.reward_l, small.env.reward_h, small.optimiser.lr) == (
+    assert (small.network.algorithm, small.env.preset, small.env.litter_divisor, small.env.entropy_divisor, small.optimiser.lr) == (
         "dddqn", "small", 10.0, 100.0, 1e-7)
     assert small.env.params().max_steps == 800 and small.exploration.off_step is None
     large = get_config("rainbow_large")
     assert (large.optimiser.lr, large.schedule.total_env_steps, large.exploration.off_step, large.replay.buffer_size) == (
         1e-6, 10_000_000, 5_000_000, 1_500_000)
     assert large.env.params().max_steps == 400 and large.env.params().collision_mode == "terminate"
-    assert math.isinf(get_config("rainbow_large_no_entropy").env.reward_h)
-    assert get_config("rainbow_large_h10").env.reward_h == 10.0
+    assert math.isinf(get_config("rainbow_large_no_entropy").env.entropy_divisor)
+    assert get_config("rainbow_large_h10").env.entropy_divisor == 10.0
     assert get_config("rainbow_large_shallow").network.torso == "shallow"
     cf = get_config("rainbow_large_collision_free")
-    assert cf.env.collision_free and cf.env.reward_h == 25.0 and cf.env.params().collision_mode == "forbid"
+    assert cf.env.collision_free and cf.env.entropy_divisor == 25.0 and cf.env.params().collision_mode == "forbid"
     # The paper's modified PER is rank-based (section 4); the cpu preset keeps the proportional one.
     assert all(get_config(n).replay.scheme == "rank" for n in PRESETS if n.startswith(("rainbow_large", "dddqn")))
     with pytest.raises(ValueError, match="needs a non-uniform priority"):
@@ -53,10 +53,10 @@ def test_evaluation_env_follows_the_protocol():
 
 def test_overrides_parse_types_by_part_and_bare_names():
     config = apply_overrides(get_config("cpu"), [
-        "lr=3e-4", "network.torso=deep", "collision_free=false", "total_env_steps=2_000_000", "reward_h=inf",
+        "lr=3e-4", "network.torso=deep", "collision_free=false", "total_env_steps=2_000_000", "entropy_divisor=inf",
         "num_envs=64", "exploration.off_step=none", "max_grad_norm=off", "seed=3"])
     assert config.optimiser.lr == 3e-4 and config.network.torso == "deep" and config.env.collision_free is False
-    assert config.schedule.total_env_steps == 2_000_000 and math.isinf(config.env.reward_h)
+    assert config.schedule.total_env_steps == 2_000_000 and math.isinf(config.env.entropy_divisor)
     assert config.schedule.num_envs == 64 and config.exploration.off_step is None
     assert config.optimiser.max_grad_norm is None and config.seed == 3
     # Old flat names still work, 0 meaning "off" as before.
@@ -115,9 +115,9 @@ def test_the_value_view_needs_the_mapping_env():
 
 
 def test_inf_only_where_it_means_something_and_ints_become_floats():
-    assert math.isinf(EnvConfig(reward_h=math.inf).reward_h)
-    with pytest.raises(ValueError, match="reward_l must be finite"):
-        EnvConfig(reward_l=math.inf)
+    assert math.isinf(EnvConfig(entropy_divisor=math.inf).entropy_divisor)
+    with pytest.raises(ValueError, match="litter_divisor must be finite"):
+        EnvConfig(litter_divisor=math.inf)
     lr = OptimiserConfig(lr=1).lr
     assert lr == 1.0 and isinstance(lr, float)
 
@@ -148,6 +148,15 @@ def test_old_flat_config_json_still_loads():
     assert config == dataclasses.replace(get_config("cpu"), seed=1)
     with pytest.raises(ValueError, match="unknown TrainConfig field.*wobble"):
         TrainConfig.from_dict({**flat, "wobble": 1})
+
+
+def test_grouped_config_with_the_old_reward_names_still_loads():
+    """Configs saved before reward_l / reward_h became litter_divisor / entropy_divisor."""
+    saved = get_config("cpu_value").to_dict()
+    env = saved["env"]
+    env["reward_l"], env["reward_h"] = env.pop("litter_divisor"), env.pop("entropy_divisor")
+    assert TrainConfig.from_json(json.dumps(saved)) == get_config("cpu_value")
+    assert apply_overrides(get_config("cpu"), ["reward_h=10"]).env.entropy_divisor == 10.0  # old --set name
 
 
 def test_parse_value_by_annotation():

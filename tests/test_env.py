@@ -64,7 +64,7 @@ def test_presets_match_the_paper():
         (dict(litter_count=5000), "litter_count"),
         (dict(grid_shape=(1, 32, 24)), "grid_shape"),
         (dict(entropy_threshold=0.9), "entropy_threshold"),
-        (dict(reward_h=0.0), "reward_h must be"),
+        (dict(entropy_divisor=0.0), "entropy_divisor must be"),
         # issue 11: types and ranges that used to fail later, deep inside JAX, or not at all
         (dict(grid_shape=(32, 32)), "grid_shape must be three integer sizes"),
         (dict(grid_shape=(32.5, 32, 24)), "grid_shape must be three integer sizes"),
@@ -179,8 +179,8 @@ def test_rewards_pay_each_cell_once_and_counters_match_the_grids(large):
     paid_litter = paid_entropy = 0.0
     previous = state
     for state, reward, info in rollout(jax.random.key(2), state, large, 150):
-        paid_litter += float(info["reward_litter"]) * large.reward_l
-        paid_entropy += float(info["reward_entropy"]) * large.reward_h
+        paid_litter += float(info["reward_litter"]) * large.litter_divisor
+        paid_entropy += float(info["reward_entropy"]) * large.entropy_divisor
         assert np.all(np.asarray(state.labelled) >= np.asarray(previous.labelled))  # sets only grow
         assert np.all(np.asarray(state.discovered) >= np.asarray(previous.discovered))
         assert float(reward) == pytest.approx(float(info["reward_litter"] + info["reward_entropy"]))
@@ -212,7 +212,7 @@ def test_a_labelled_cell_is_never_paid_again(large):
     assert float(after.belief[centre_cell]) >= large.litter_logodds  # back above the threshold ...
     assert bool(after.labelled[centre_cell])
     newly = int(after.n_labelled) - 1
-    assert float(info["reward_litter"]) == pytest.approx(newly / large.reward_l)  # ... but not paid again
+    assert float(info["reward_litter"]) == pytest.approx(newly / large.litter_divisor)  # ... but not paid again
     assert newly == int(after.labelled.sum()) - 1
 
 
@@ -234,7 +234,7 @@ def test_reward_closed_form_on_a_flat_floor(large):
 
 
 def test_entropy_term_can_be_switched_off(large):
-    params = dataclasses.replace(large, reward_h=math.inf)
+    params = dataclasses.replace(large, entropy_divisor=math.inf)
     bank = random_bank(params)
     _, state = reset(jax.random.key(0), params, bank)
     results = rollout(jax.random.key(1), state, params, 60)

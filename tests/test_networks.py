@@ -287,9 +287,9 @@ def test_value_channel_closed_form():
     got = np.asarray(value_channel(observe(state, params)[None], params)[0])
     prior = np.clip(np.asarray(litter_prior(jnp.asarray(heights), params)), 1e-4, 1 - 1e-4)
     q = 1.0 / (1.0 + (1.0 - prior) / prior * np.exp(-logodds))
-    expected = np.where(logodds >= params.litter_logodds, 0.0, q) / params.reward_l + np.where(
-        np.abs(logodds) >= params.discovered_logodds, 0.0, 1.0) / params.reward_h
-    scale = 1.0 / params.reward_l + 1.0 / params.reward_h
+    expected = np.where(logodds >= params.litter_logodds, 0.0, q) / params.litter_divisor + np.where(
+        np.abs(logodds) >= params.discovered_logodds, 0.0, 1.0) / params.entropy_divisor
+    scale = 1.0 / params.litter_divisor + 1.0 / params.entropy_divisor
     np.testing.assert_allclose(got, expected / scale, rtol=1e-4, atol=1e-6)
     assert got[0, 1] == 0.0 and got[10, 10] < got[5, 10] <= 1.0  # paid out; the valley is worth more
     carry = PlannerCarry(prior_logodds=jnp.log(prior) - jnp.log1p(-prior), cells=None, log_ratio=None)

@@ -104,9 +104,9 @@ def brute_force_cell_reward(l, q, labelled, discovered, ratios, params):
                 p *= c if zi == m else 1.0 - c
                 after += a if zi == 1 else -a
             if not labelled and after >= params.litter_logodds:
-                total += p / params.reward_l
+                total += p / params.litter_divisor
             if not discovered and abs(after) >= params.discovered_logodds:
-                total += p / params.reward_h
+                total += p / params.entropy_divisor
     return total
 
 
@@ -151,9 +151,9 @@ def brute_force_path_reward(state, prior, positions, params):
             for s, p in dist.items():
                 after = belief[cell] + s
                 if not labelled[cell] and after >= params.litter_logodds:
-                    total += p / params.reward_l
+                    total += p / params.litter_divisor
                 if not discovered[cell] and abs(after) >= params.discovered_logodds:
-                    total += p / params.reward_h
+                    total += p / params.entropy_divisor
     return total
 
 
@@ -285,8 +285,8 @@ def test_expected_cell_reward_lumps_many_measurements_closely():
     for k in range(n + 1):
         p = math.comb(n, k) * c**k * (1 - c) ** (n - k)
         e = a * (2 * k - n)
-        exact += p * (q * (e >= params.litter_logodds) + (1 - q) * (-e >= params.litter_logodds)) / params.reward_l
-        exact += p * (abs(e) >= params.discovered_logodds) / params.reward_h
+        exact += p * (q * (e >= params.litter_logodds) + (1 - q) * (-e >= params.litter_logodds)) / params.litter_divisor
+        exact += p * (abs(e) >= params.discovered_logodds) / params.entropy_divisor
     got = float(expected_cell_reward(jnp.float32(0.0), jnp.float32(q), False, False, jnp.float32(n), jnp.float32(a), params))
     assert got == pytest.approx(exact, abs=0.03)
 
