@@ -184,6 +184,7 @@ class OptimiserConfig(_Part):
     """Adam on the IS-weighted TD loss (eq. 23) or the C51 loss; the target-net copy."""
 
     lr: float = 1e-6
+    lr_final: Optional[float] = None  # None = constant lr; else cosine decay from lr to lr_final over the run's updates
     adam_eps: float = 1.5e-4
     max_grad_norm: Optional[float] = 10.0  # None = no clipping
     huber_delta: Optional[float] = None  # DDDQN only; None = squared TD error (eq. 23)
@@ -192,6 +193,8 @@ class OptimiserConfig(_Part):
     def rules(self):
         return [
             (self.lr > 0, f"lr must be a positive finite number, got {self.lr}"),
+            (self.lr_final is None or 0 <= self.lr_final <= self.lr,
+             f"lr_final must be in [0, lr={self.lr}] (None = constant lr), got {self.lr_final}"),
             (self.adam_eps > 0, f"adam_eps must be > 0, got {self.adam_eps}"),
             (self.max_grad_norm is None or self.max_grad_norm > 0, f"max_grad_norm must be > 0 (None = off), got {self.max_grad_norm}"),
             (self.huber_delta is None or self.huber_delta > 0, f"huber_delta must be > 0 (None = off), got {self.huber_delta}"),
@@ -293,6 +296,11 @@ class ScheduleConfig(_Part):
     @property
     def iterations_per_update(self) -> int:
         return max(1, self.env_steps_per_update // self.num_envs)
+
+    @property
+    def total_updates(self) -> int:
+        """Gradient updates of the whole run (about: learning starts at learning_starts transitions)."""
+        return max(1, (self.total_env_steps - self.learning_starts) // self.env_steps_per_update)
 
     @property
     def env_steps_per_chunk(self) -> int:

@@ -76,8 +76,13 @@ class TrainFns(NamedTuple):
         return (self.train_block if learning else self.act_block)(ts)
 
 
-def make_optimizer(config: OptimiserConfig) -> optax.GradientTransformation:
-    adam = optax.adam(config.lr, eps=config.adam_eps)
+def make_optimizer(config: OptimiserConfig, total_updates: int) -> optax.GradientTransformation:
+    """Adam after global-norm clipping; the learning rate constant, or (`lr_final`) cosine-decayed to
+    lr_final over `total_updates` and constant after."""
+    lr = config.lr
+    if config.lr_final is not None:
+        lr = optax.cosine_decay_schedule(config.lr, total_updates, alpha=config.lr_final / config.lr)
+    adam = optax.adam(lr, eps=config.adam_eps)
     if config.max_grad_norm is not None:
         return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
     return adam
@@ -88,7 +93,7 @@ def make_train(config: TrainConfig, env: LearnerEnv) -> TrainFns:
     schedule, optimiser, net_config = config.schedule, config.optimiser, config.network
     num_envs = schedule.num_envs
     network = make_network(net_config, env.num_actions, config.env.network_env_params())
-    optimizer = make_optimizer(optimiser)
+    optimizer = make_optimizer(optimiser, schedule.total_updates)
     replay_fns = make_replay(config, env)
     support = categorical_support(net_config.num_atoms, net_config.v_min, net_config.v_max)
     theta0 = env.initial_entropy if config.exploration.theta0 is None else config.exploration.theta0

@@ -48,6 +48,7 @@ from flax import struct
 from gymnax.environments import environment, spaces
 
 from mapping_jax import env as functional
+from mapping_jax.maps.bank import validate_source
 from mapping_jax.observation import observe
 from mapping_jax.types import EnvParams, EnvState
 
@@ -95,9 +96,10 @@ class UnderwaterMapping(environment.Environment):
             from mapping_jax.maps import shipped_split
 
             maps = shipped_split(self.params)[0]
-        elif hasattr(maps, "validate"):
-            maps.validate(self.params)
+        else:
+            validate_source(maps, self.params)
         self._maps = maps
+        self._last_checked = None
 
     @property
     def default_params(self) -> GymnaxParams:
@@ -137,15 +139,34 @@ class UnderwaterMapping(environment.Environment):
         return functional.legal_action_mask(state, self.params)
 
     # ---- the public API (the same under every gymnax version) ---------------
-    @functools.partial(jax.jit, static_argnames=("self",))
+    def _checked(self, params: GymnaxParams | None) -> GymnaxParams:
+        """`params` (default: `default_params`) after checking swapped-in maps against the env's EnvParams.
+
+        Maps handed over by `params.replace(maps=...)` are validated once (the
+        last ones checked are remembered); inside a jit trace, where they are
+        tracers, nothing can be checked (`validate_source`).
+        """
+        if params is None:
+            return self.default_params
+        if params.maps is not self._maps and params.maps is not self._last_checked:
+            validate_source(params.maps, self.params)
+            self._last_checked = params.maps
+        return params
+
     def reset(self, key: chex.PRNGKey, params: GymnaxParams | None = None) -> tuple[chex.Array, EnvState]:
         """(obs (X+2, Y+2, 5) float32, state) of a fresh episode."""
-        return self.reset_env(key, self.default_params if params is None else params)
+        return self._reset(key, self._checked(params))
 
-    @functools.partial(jax.jit, static_argnames=("self",))
     def step(self, key: chex.PRNGKey, state: EnvState, action, params: GymnaxParams | None = None):
         """One step with auto-reset; five or six values by `step_api` (module docstring)."""
-        params = self.default_params if params is None else params
+        return self._step(key, state, action, self._checked(params))
+
+    @functools.partial(jax.jit, static_argnames=("self",))
+    def _reset(self, key: chex.PRNGKey, params: GymnaxParams) -> tuple[chex.Array, EnvState]:
+        return self.reset_env(key, params)
+
+    @functools.partial(jax.jit, static_argnames=("self",))
+    def _step(self, key: chex.PRNGKey, state: EnvState, action, params: GymnaxParams):
         key_step, key_reset = jax.random.split(key)  # as in mapping_jax.env.step_auto_reset
         obs, next_state, reward, terminated, info = self.step_env(key_step, state, action, params)
         truncated = self.is_truncated(next_state, params) & ~terminated

@@ -14,6 +14,7 @@ from gymnax.wrappers.purerl import LogWrapper  # noqa: E402
 
 from mapping_jax import env as functional  # noqa: E402
 from mapping_jax.gymnax_env import UnderwaterMapping, installed_step_api  # noqa: E402
+from mapping_jax.maps.bank import MapBank  # noqa: E402
 from mapping_jax.types import EnvParams  # noqa: E402
 from conftest import random_bank  # noqa: E402
 
@@ -112,6 +113,19 @@ def test_params_swap_changes_maps_and_horizon(maps):
         _, state, _, _, trunc, _ = env.step(jax.random.key(t), state, 0, swapped)
         truncated.append(bool(trunc))
     assert truncated == [False, True, False, True]
+
+
+def test_swapped_in_maps_out_of_range_are_refused(maps):
+    """params.replace(maps=...) with heights at the flight altitude: a ValueError naming it, at reset and step."""
+    env = UnderwaterMapping(PARAMS, maps)
+    bad = env.default_params.replace(maps=MapBank(jnp.full((1, 10, 10), PARAMS.altitude, jnp.int32)))
+    _, state = env.reset(jax.random.key(0))
+    with pytest.raises(ValueError, match="map heights span"):
+        env.reset(jax.random.key(0), bad)
+    with pytest.raises(ValueError, match="map heights span"):
+        env.step(jax.random.key(0), state, 0, bad)
+    with pytest.raises(ValueError, match="maps are"):
+        UnderwaterMapping(PARAMS, random_bank(EnvParams.large(), n=1))  # a 32 x 32 bank for a 10 x 10 grid
 
 
 def test_vmap_and_gymnax_log_wrapper(maps):

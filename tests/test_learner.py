@@ -12,14 +12,15 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from agents import exploration
 from agents.checkpoint import load_checkpoint, save_checkpoint
-from agents.config import ExplorationConfig
+from agents.config import ExplorationConfig, OptimiserConfig
 from agents.overrides import apply_overrides
 from agents.envs import coverage_env, make_env, rollout_returns
-from agents.learner import make_train, summarize_chunk
+from agents.learner import make_optimizer, make_train, summarize_chunk
 from agents.policies import greedy_legal
 from agents.replay import sum_tree_set
 from agents.presets import get_config
@@ -73,6 +74,29 @@ def test_entropy_exploration_schedule():
     assert float(exploration.epsilon(never, h0, jnp.int32(5000), jnp.float32(1e-3))) > 0
     linear = ExplorationConfig(mode="linear", decay_steps=100, eps_start=1.0, eps_final=0.2)
     assert float(exploration.epsilon(linear, h0, jnp.int32(50), jnp.float32(h0))) == pytest.approx(0.6)
+
+
+def test_learning_rate_is_constant_or_cosine_decayed_to_lr_final():
+    """Adam's step on a constant gradient is about -lr: read the schedule off the updates."""
+    grads = {"w": jnp.ones(3)}
+
+    def steps(optimiser, n=12, total_updates=10):
+        optimizer, params = make_optimizer(optimiser, total_updates), {"w": jnp.zeros(3)}
+        state, out = optimizer.init(params), []
+        for _ in range(n):
+            update, state = optimizer.update(grads, state, params)
+            out.append(-float(update["w"][0]))
+        return np.array(out), state
+
+    constant, state = steps(OptimiserConfig(lr=1e-3, max_grad_norm=10.0))
+    np.testing.assert_allclose(constant, 1e-3, rtol=1e-3)
+    plain = optax.chain(optax.clip_by_global_norm(10.0), optax.adam(1e-3)).init({"w": jnp.zeros(3)})
+    assert jax.tree.structure(state) == jax.tree.structure(plain)  # checkpoints of constant-lr runs still load
+    decayed, _ = steps(OptimiserConfig(lr=1e-3, lr_final=1e-4, max_grad_norm=10.0))
+    np.testing.assert_allclose(decayed[[0, 5, 10, 11]], [1e-3, 5.5e-4, 1e-4, 1e-4], rtol=1e-3)
+    assert np.all(np.diff(decayed[:11]) < 0)
+    with pytest.raises(ValueError, match="lr_final must be in"):
+        OptimiserConfig(lr=1e-3, lr_final=2e-3)
 
 
 # ---------------------------------------------------------------------------
