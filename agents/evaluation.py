@@ -369,7 +369,8 @@ def record_episode(
 
 
 def validate(config, apply_fn, variables, maps, episodes: int | None = None) -> dict[str, Any]:
-    """Greedy policy (noise off, breaker on) on the validation maps: Table-1 rows after 50 steps and at the end.
+    """Greedy policy (noise off, breaker on) on the validation maps: Table-1 rows after 50 steps and at the
+    end, and at step 350 where episodes are longer (the learning target of the large preset).
 
     config: the run's `TrainConfig`; apply_fn(variables, obs) -> q (`agents.runs.GreedyQ`);
     episodes: by default `config.schedule.eval_episodes`.
@@ -377,6 +378,9 @@ def validate(config, apply_fn, variables, maps, episodes: int | None = None) -> 
     policy = with_breaker(q_policy(apply_fn, variables, name=config.name))
     params = config.env.eval_params()
     episodes = config.schedule.eval_episodes if episodes is None else episodes
-    summary = evaluate(policy, params, maps, episodes=episodes, steps=params.max_steps, seed=0).summary()
-    return {"after_50": summary["after_50"], "end": summary["end"],
-            "illegal_requests_per_episode": summary["illegal_requests_per_episode"]}
+    results = evaluate(policy, params, maps, episodes=episodes, steps=params.max_steps, seed=0)
+    summary = results.summary()
+    rows = {"after_50": summary["after_50"], "end": summary["end"]}
+    if params.max_steps > 350:
+        rows["at_350"] = results.row(350)
+    return {**rows, "illegal_requests_per_episode": summary["illegal_requests_per_episode"]}

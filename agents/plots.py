@@ -86,14 +86,27 @@ def plot_litter_overlay(curves: Mapping[str, np.ndarray], path: str | Path, tota
     return Path(path)
 
 
+def training_minutes(metrics: Sequence[Mapping], env_steps: np.ndarray) -> np.ndarray:
+    """Training wall-clock (minutes, validation excluded) of the chunks up to each of `env_steps`.
+
+    metrics: metrics.jsonl records in order, each with env_steps (after its chunk) and chunk_seconds.
+    """
+    done = np.array([m["env_steps"] for m in metrics])
+    seconds = np.concatenate([[0.0], np.cumsum([m["chunk_seconds"] for m in metrics])])
+    return seconds[np.searchsorted(done, np.asarray(env_steps), side="right")] / 60.0
+
+
 def plot_training_curve(metrics: Sequence[Mapping], evals: Sequence[Mapping], path: str | Path,
                         episode_metric: str = "litter_found") -> Path:
-    """Panels against env steps: a training-episode metric and the loss (if `metrics`), validation
-    litter found (if `evals`); no empty panel for missing data.
+    """Panels: a training-episode metric and the loss against env steps (if `metrics`), validation litter
+    found against env steps (if `evals`) and against training wall-clock (if the metrics time their chunks);
+    no empty panel for missing data.
 
-    metrics: the run's metrics.jsonl records (null values allowed); evals: its eval.jsonl records.
+    metrics: the run's metrics.jsonl records (null values allowed); evals: its eval.jsonl records
+    (after_50, end and, in newer runs, at_350).
     """
-    n_panels = max(1, (2 if metrics else 0) + (1 if evals else 0))
+    timed = bool(metrics) and all("chunk_seconds" in m for m in metrics)
+    n_panels = max(1, (2 if metrics else 0) + (1 + timed if evals else 0))
     fig, axes = plt.subplots(1, n_panels, figsize=(5 * n_panels, 4), squeeze=False)
     axes = list(axes[0])
     if metrics:
@@ -113,14 +126,20 @@ def plot_training_curve(metrics: Sequence[Mapping], evals: Sequence[Mapping], pa
         axes[1].set_yscale("log")
         axes[1].set_xlabel("env steps")
     if evals:
-        steps = np.array([e["env_steps"] for e in evals], dtype=float)  # floats: scientific tick labels
-        axes[-1].errorbar(steps, [e["end"]["mean"] for e in evals], yerr=[e["end"]["std"] for e in evals],
-                          fmt="o-", label="at end")
-        axes[-1].errorbar(steps, [e["after_50"]["mean"] for e in evals], yerr=[e["after_50"]["std"] for e in evals],
-                          fmt="s-", label="after 50 steps")
-        axes[-1].set_title("validation maps: litter found (greedy + breaker)")
-        axes[-1].set_xlabel("env steps")
-        axes[-1].legend()
+        x_steps = np.array([e["env_steps"] for e in evals], dtype=float)  # floats: scientific tick labels
+        xs = [(x_steps, "env steps")]
+        if timed:
+            xs.append((training_minutes(metrics, x_steps), "training minutes"))
+        rows = [("end", "o-", "at end"), ("at_350", "^-", "at step 350"), ("after_50", "s-", "after 50 steps")]
+        for ax, (x, label) in zip(axes[len(axes) - len(xs):], xs):
+            for key, fmt, name in rows:
+                have = [i for i, e in enumerate(evals) if key in e]
+                if have:
+                    ax.errorbar(x[have], [evals[i][key]["mean"] for i in have],
+                                yerr=[evals[i][key]["std"] for i in have], fmt=fmt, label=name)
+            ax.set_title("validation maps: litter found (greedy + breaker)")
+            ax.set_xlabel(label)
+            ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -6,8 +6,8 @@
 A run directory holds:
   config.json            the resolved TrainConfig (the run's identity; resuming reads it)
   metrics.jsonl          one line per chunk: env_steps, updates, steps/s, training-episode stats
-  eval.jsonl             one line per validation: Table-1 rows after 50 steps and at the end
-  training_curve.png     training-episode metric, loss and validation litter vs env steps
+  eval.jsonl             one line per validation: Table-1 rows after 50 steps, at step 350 and at the end
+  training_curve.png     training-episode metric, loss; validation litter vs env steps and training minutes
   checkpoints/ckpt-*/    the whole TrainState (params, target, Adam, replay, env states, key)
   policy/ckpt-*/         the online network only, for `policy_from_run`
 

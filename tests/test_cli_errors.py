@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from agents import runs
+from agents import plots, runs
 from agents.checkpoint import save_checkpoint
 from agents.evaluation import evaluate
 from agents.presets import get_config
@@ -159,3 +159,14 @@ def test_training_curve_has_no_empty_panel(tmp_path):
     runs.plot_run(tmp_path, "litter_found")
     width_three = matplotlib.image.imread(tmp_path / runs.PLOT_FILE).shape[1]
     assert width_two * 3 == width_three * 2
+    # Timed chunks add validation against training minutes; at_350 (newer runs) is drawn where present.
+    (tmp_path / runs.METRICS_FILE).write_text("".join(json.dumps(
+        {"env_steps": 100 * n, "litter_found": 1.0, "loss": 1.0, "chunk_seconds": 30.0}) + "\n" for n in range(1, 9)))
+    with open(tmp_path / runs.EVAL_FILE, "a") as f:
+        f.write(json.dumps({"env_steps": 800, "end": {"mean": 4.0, "std": 1.0}, "after_50": {"mean": 2.0, "std": 0.5},
+                            "at_350": {"mean": 3.5, "std": 1.0}}) + "\n")
+    runs.plot_run(tmp_path, "litter_found")
+    assert matplotlib.image.imread(tmp_path / runs.PLOT_FILE).shape[1] * 3 == width_three * 4
+    metrics = [json.loads(line) for line in (tmp_path / runs.METRICS_FILE).read_text().splitlines()]
+    np.testing.assert_allclose(plots.training_minutes(metrics, np.array([50, 100, 400, 450, 800])),
+                               [0.0, 0.5, 2.0, 2.0, 4.0])
