@@ -29,7 +29,9 @@ Protocol (paper section 5, Table 1 and Figures 12, 14, 19, 20):
 All episodes run as one jitted rollout: `lax.scan` over a chunk of steps,
 `vmap` over episodes; chunks follow each other with a progress bar.
 `validate` is the protocol as the training loop runs it on the held-out
-maps (greedy Q-policy, oscillation breaker on).
+maps (greedy Q-policy, oscillation breaker on). `coverage_entropy_left` is
+the coverage gridworld's counterpart (Figures 7-8): what a greedy policy
+leaves unvisited on each layout.
 """
 
 from __future__ import annotations
@@ -37,15 +39,16 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.policies import LAWN_MOWER_START, Policy, q_policy, with_breaker
+from agents.policies import LAWN_MOWER_START, Policy, greedy_legal, q_policy, with_breaker
 from mapping_jax import env
+from mapping_jax import gridworld as gw
 from mapping_jax.litter import place_litter
 from mapping_jax.maps import validate_source
 from mapping_jax.observation import observe
@@ -384,3 +387,37 @@ def validate(config, apply_fn, variables, maps, episodes: int | None = None) -> 
     if params.max_steps > 350:
         rows["at_350"] = results.row(350)
     return {**rows, "illegal_requests_per_episode": summary["illegal_requests_per_episode"]}
+
+
+# ---------------------------------------------------------------------------
+# The coverage gridworld (paper section 4, Figures 7-8)
+# ---------------------------------------------------------------------------
+
+
+def coverage_entropy_left(q_fn: Callable[[chex.Array], chex.Array], layouts: chex.Array, steps: int,
+                          episodes: int, seed: int = 0) -> np.ndarray:
+    """(L, E, H, W) entropy left per cell after `steps` greedy moves, E episodes on each of L layouts.
+
+    q_fn(obs (H, W, 3)) -> (4,) Q-values; the policy takes the best legal move
+    (collisions forbidden), so what is left is what it chose not to visit.
+    Episode e of every layout starts from the free cell drawn by
+    `fold_in(PRNGKey(seed), e)`: every policy and layout sees the same starts.
+    """
+    layouts = jnp.asarray(layouts, bool)
+    chex.assert_rank(layouts, 3)
+    params = gw.GridParams(max_steps=steps, collision_mode="forbid")
+
+    def episode(obstacles, e):
+        key = jax.random.fold_in(jax.random.PRNGKey(seed), e)
+        cell = jax.random.categorical(key, jnp.where(obstacles.reshape(-1), -jnp.inf, 0.0))
+        state = gw.init_state(obstacles, jnp.stack([cell // obstacles.shape[1], cell % obstacles.shape[1]]))
+
+        def move(state, key):
+            action = greedy_legal(q_fn(gw.observe(state, params)), gw.legal_action_mask(state, params))
+            return gw.step(key, state, action, params)[1], None
+
+        state, _ = jax.lax.scan(move, state, jax.random.split(key, steps))
+        return gw.entropy(state, params)
+
+    per_layout = jax.vmap(lambda obstacles: jax.vmap(lambda e: episode(obstacles, e))(jnp.arange(episodes)))
+    return np.asarray(jax.jit(per_layout)(layouts))

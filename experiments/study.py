@@ -80,9 +80,11 @@ def finished(path: Path) -> bool:
     return (path / "final_eval.json").exists()
 
 
-def train_all(commands: dict[Path, list[str]], jobs: int) -> None:
-    """Run every unfinished run's command ({run directory: command}), `jobs` at a time; logs in `<run>.log`."""
-    pending = [(path, command) for path, command in commands.items() if not finished(path)]
+def train_all(commands: dict[Path, list[str]], jobs: int, is_finished=finished) -> None:
+    """Run every unfinished run's command ({run directory: command}), `jobs` at a time; logs in `<run>.log`.
+
+    is_finished(run directory) -> bool: by default the run has its final evaluation."""
+    pending = [(path, command) for path, command in commands.items() if not is_finished(path)]
     running: list[subprocess.Popen] = []
     while pending or running:
         running = [p for p in running if p.poll() is None]

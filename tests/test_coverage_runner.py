@@ -1,0 +1,70 @@
+"""Figures 7-8: the coverage gridworld's evaluation (agents.evaluation.coverage_entropy_left) and its runner."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from agents.checkpoint import save_checkpoint
+from agents.envs import make_env
+from agents.evaluation import coverage_entropy_left
+from agents.networks import make_network
+from agents.presets import get_config
+from experiments import coverage
+from mapping_jax import gridworld as gw
+
+
+def always_right(obs):
+    return jnp.array([0.0, 0.0, 0.0, 1.0])  # up, down, left, right: right whenever it is legal
+
+
+def test_entropy_left_follows_the_policy_and_vmap_equals_one_layout_at_a_time():
+    layouts = gw.layout_bank(("open", "tunnel"))
+    left = coverage_entropy_left(always_right, layouts, steps=15, episodes=3, seed=1)
+    assert left.shape == (2, 3, 12, 12)
+    assert np.all(left <= 1.0) and np.all(left >= 0.0)
+    np.testing.assert_array_equal(left[1][:, layouts[1]], 0.0)  # obstacles hold no entropy
+    visited = (left < 1.0) & ~layouts[:, None]
+    assert np.all(visited.sum(axis=(2, 3)) <= 16)  # the start and at most one new cell per move
+    # On the open layout "right" runs along the start's row to the border, then along the border.
+    for e in range(3):
+        rows, columns = np.nonzero(visited[0, e])
+        start_row = rows[np.argmin(columns)]
+        assert np.all((rows == start_row) | (columns == 11)) and (columns == 11).any(), (rows, columns)
+    alone = coverage_entropy_left(always_right, layouts[1:], steps=15, episodes=3, seed=1)
+    np.testing.assert_array_equal(alone[0], left[1])  # the same starts, whatever the other layouts
+    np.testing.assert_array_equal(coverage_entropy_left(always_right, layouts, 15, 3, seed=1), left)
+
+
+def make_run(path, variant: str, seed: int, finished: bool = True):
+    """A run directory as `experiments.train --config coverage` leaves it (an untrained policy)."""
+    config = get_config("coverage", env=dict(collision_free=variant == "collision_free"))
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(config.to_json())
+    total = config.schedule.total_env_steps
+    (path / "metrics.jsonl").write_text(json.dumps({"env_steps": total if finished else total // 2}) + "\n")
+    env = make_env(config.env)
+    network = make_network(config.network, env.num_actions)
+    variables = network.init(jax.random.PRNGKey(seed), jnp.zeros((1,) + env.obs_shape))
+    save_checkpoint(path / "policy", dict(variables), {"iteration": 1}, tag=1)
+
+
+def test_runner_commands_report_and_figure(tmp_path):
+    command = coverage.train_command(tmp_path, "terminal", 3, ("total_env_steps=2000",))
+    assert command[command.index("--config") + 1] == "coverage"
+    assert "collision_free=false" in command and "seed=3" in command and "total_env_steps=2000" in command
+    for variant in coverage.VARIANTS:
+        make_run(coverage.run_dir(tmp_path, variant, 0), variant, 0)
+    make_run(coverage.run_dir(tmp_path, "terminal", 1), "terminal", 1, finished=False)
+    assert "--resume" in coverage.train_command(tmp_path, "terminal", 1)
+    assert not coverage.finished(coverage.run_dir(tmp_path, "terminal", 1))
+    text = coverage.main(["--out", str(tmp_path), "--seeds", "0", "1", "--report"])
+    header, _, *rows = [line for line in text.splitlines() if line.startswith("|")]
+    assert header.split("|")[3:-1] == [f" {name} " for name in gw.LAYOUTS]
+    assert [row.split("|")[1:3] for row in rows] == [[" collision_free ", " 1 "], [" terminal ", " 1 "]]
+    percent = [float(cell.split("±")[0]) for row in rows for cell in row.split("|")[3:-1]]
+    assert all(0.0 <= p < 100.0 for p in percent)  # every start cell is visited
+    assert (tmp_path / "coverage.md").read_text() == text and (tmp_path / "coverage.png").stat().st_size > 5000
