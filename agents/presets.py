@@ -9,7 +9,8 @@ within about an hour on a 2-core CPU (large env, collision-free, shallow
 torso, many parallel envs, larger learning rate, smaller buffer); `cpu_ego`,
 `cpu` with the egocentric view and staggered episode starts; `cpu_value`,
 `cpu_ego` plus a channel of the reward each cell still pays under the
-litter's depth prior; `tiny`
+litter's depth prior; `cpu_value_2h`, `cpu_value` on a schedule that fills
+two hours of the 2-core machine for one run alone; `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -81,6 +82,11 @@ PRESETS: dict[str, TrainConfig] = {
     "cpu_value": _with(_CPU, network=dict(view="egocentric_value"),
                        exploration=dict(decay_steps=360_000, off_step=576_000),
                        schedule=dict(stagger_starts=True, total_env_steps=720_000)),
+    # cpu_value on a schedule that fills two hours of this 2-core machine for one run alone: 1.92M env steps,
+    # 119k updates (about 105 minutes at ~300 env steps/s, plus validation), exploration scaled with it.
+    "cpu_value_2h": _with(_CPU, network=dict(view="egocentric_value"),
+                          exploration=dict(decay_steps=960_000, off_step=1_536_000),
+                          schedule=dict(stagger_starts=True, total_env_steps=1_920_000)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

@@ -57,7 +57,7 @@ VARIANTS: dict[str, tuple[str, ...]] = {
 }
 
 # Finalists: presets trained on their own (full) schedule, `--config NAME` and the seed only.
-FINALS = ("cpu_value",)
+FINALS = ("cpu_value", "cpu_value_2h")
 
 
 def run_dir(out: Path, variant: str, seed: int) -> Path:
