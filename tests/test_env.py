@@ -302,11 +302,11 @@ def test_jit_equals_no_jit_and_same_key_same_trajectory(large):
 def test_vmap_over_envs_equals_a_python_loop(large):
     bank = random_bank(large, n=6)
     keys = jax.random.split(jax.random.key(7), 5)
-    obs, states = jax.vmap(env.reset, in_axes=(0, None, None))(keys, large, bank)
+    obs, states = jax.jit(jax.vmap(env.reset, in_axes=(0, None, None)), static_argnums=1)(keys, large, bank)
     assert len(set(np.asarray(states.map_id).tolist() + [-9])) > 2  # different maps per env
     actions = jnp.arange(5) % 8
     step_keys = jax.random.split(jax.random.key(8), 5)
-    batched = jax.vmap(env.step, in_axes=(0, 0, 0, None))(step_keys, states, actions, large)
+    batched = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)), static_argnums=3)(step_keys, states, actions, large)
     for i in range(5):
         state_i = jax.tree.map(lambda x: x[i], states)
         single = step(step_keys[i], state_i, actions[i], large)

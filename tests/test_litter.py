@@ -62,7 +62,7 @@ def test_layer_statistics_match_a_literal_reading_of_the_paper(large):
     heights = layered_map(sizes)
     layers = heights - heights.min()
     keys = jax.random.split(jax.random.key(1), 2000)
-    masks = np.asarray(jax.vmap(lambda k: place_litter(k, jnp.asarray(heights), large))(keys))
+    masks = np.asarray(jax.jit(jax.vmap(lambda k: place_litter(k, jnp.asarray(heights), large)))(keys))
     ours = np.array([[m[layers == n].sum() for n in range(8)] for m in masks]).mean(0)
     rng = np.random.default_rng(2)
     theirs = np.array(

@@ -60,7 +60,7 @@ def test_shapes_range_and_no_nan(learned, batch):
     lo, hi = EnvParams.large().height_range
     assert np.all(heights.min(axis=(1, 2)) == lo) and np.all(heights.max(axis=(1, 2)) == hi)
     assert np.all(np.asarray(draws.map_id) == -1) and np.all(np.asarray(draws.augmentation) == 0)
-    relief = np.asarray(jax.vmap(learned.relief)(keys))
+    relief = np.asarray(jax.jit(jax.vmap(learned.relief))(keys))
     assert np.all(np.isfinite(relief)) and np.all(np.abs(relief) <= 1.0)
 
 

@@ -219,7 +219,7 @@ def test_egocentric_view_matches_numpy_and_centres_the_agent(preset):
 
     params = EnvParams.preset(preset)
     bank = random_bank(params, n=3)
-    obs, state = jax.vmap(lambda k: reset(k, params, bank))(jax.random.split(jax.random.PRNGKey(4), 5))
+    obs, state = jax.jit(jax.vmap(lambda k: reset(k, params, bank)))(jax.random.split(jax.random.PRNGKey(4), 5))
     views = np.asarray(jax.jit(egocentric_view)(obs))
     size = params.grid_shape[0] + params.grid_shape[0] % 2
     assert views.shape == (5, size, size, 8)

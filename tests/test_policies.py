@@ -136,7 +136,7 @@ def test_random_policy_is_uniform_over_legal_actions():
     legal = np.asarray(legal_action_mask(state, params))
     assert legal.sum() == 5
     keys = jax.random.split(jax.random.PRNGKey(0), 4000)
-    actions = np.asarray(jax.vmap(lambda k: random_policy().act(k, None, state, (), params)[0])(keys))
+    actions = np.asarray(jax.jit(jax.vmap(lambda k: random_policy().act(k, None, state, (), params)[0]))(keys))
     counts = np.bincount(actions, minlength=params.n_actions)
     assert np.all(counts[~legal] == 0)
     assert np.all(np.abs(counts[legal] / 4000 - 0.2) < 0.03)
@@ -184,7 +184,7 @@ def test_greedy_moves_toward_uncertain_cells():
     assert np.argmax(gains) == PLUS_X
     assert gains[PLUS_X] > gains[MINUS_X]
     keys = jax.random.split(jax.random.PRNGKey(0), 16)
-    actions = jax.vmap(lambda k: greedy_policy().act(k, None, state, (), params)[0])(keys)
+    actions = jax.jit(jax.vmap(lambda k: greedy_policy().act(k, None, state, (), params)[0]))(keys)
     assert np.all(np.asarray(actions) == PLUS_X)
 
 
@@ -218,7 +218,7 @@ def test_greedy_ties_are_broken_by_the_key():
     heights = jnp.full((12, 12), 8, jnp.int32)
     state = state_at(heights, (6, 6), params)  # symmetric: +y and -y tie, +x and -x tie
     keys = jax.random.split(jax.random.PRNGKey(1), 64)
-    actions = np.asarray(jax.vmap(lambda k: greedy_policy().act(k, None, state, (), params)[0])(keys))
+    actions = np.asarray(jax.jit(jax.vmap(lambda k: greedy_policy().act(k, None, state, (), params)[0]))(keys))
     gains = np.asarray(expected_gains(state, params))
     best = np.flatnonzero(gains >= gains.max() - 1e-6)
     assert len(best) >= 2
@@ -258,10 +258,11 @@ def test_breaker_triggers_on_the_condition_and_releases():
     heights = jnp.full((12, 12), 5, jnp.int32)
     policy = with_breaker(constant_policy(PLUS_X))
     keys = jax.random.split(jax.random.PRNGKey(0), 200)
+    act = jax.jit(jax.vmap(lambda k, state: policy.act(k, None, state, jnp.int32(0), params), in_axes=(0, None)))
 
     def actions_for(history):
         state = state_at(heights, (3, 3), params).replace(position_history=history)
-        acts, carries = jax.vmap(lambda k: policy.act(k, None, state, jnp.int32(0), params))(keys)
+        acts, carries = act(keys, state)
         assert np.all(np.asarray(carries) == 1)  # the wrapped policy's carry keeps evolving
         return np.asarray(acts)
 
