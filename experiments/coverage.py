@@ -24,12 +24,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-from experiments.study import train_all
+from experiments.study import run_command, run_dir, train_all
 from mapping_jax.cli import exit_with_error
 
 VARIANTS: dict[str, tuple[str, ...]] = {"collision_free": ("collision_free=true",),
@@ -37,18 +36,9 @@ VARIANTS: dict[str, tuple[str, ...]] = {"collision_free": ("collision_free=true"
 EPISODES = 20
 
 
-def run_dir(out: Path, variant: str, seed: int) -> Path:
-    return out / f"{variant}_s{seed}"
-
-
 def train_command(out: Path, variant: str, seed: int, sets: tuple[str, ...] = ()) -> list[str]:
     """The `experiments.train` command of one run (new or resumed); `sets`: extra overrides (tests: a tiny budget)."""
-    path = run_dir(out, variant, seed)
-    command = [sys.executable, "-m", "experiments.train", "--out", str(path), "--no-progress"]
-    if (path / "config.json").exists():
-        return command + ["--resume"]
-    overrides = [f"seed={seed}", *VARIANTS[variant], *sets]
-    return command + ["--config", "coverage"] + [arg for s in overrides for arg in ("--set", s)]
+    return run_command(run_dir(out, variant, seed), "coverage", [f"seed={seed}", *VARIANTS[variant], *sets])
 
 
 def finished(path: Path) -> bool:

@@ -64,16 +64,20 @@ def run_dir(out: Path, variant: str, seed: int) -> Path:
     return out / f"{variant}_s{seed}"
 
 
-def train_command(out: Path, variant: str, seed: int) -> list[str]:
-    """The `experiments.train` command of one run (new or resumed)."""
-    path = run_dir(out, variant, seed)
+def run_command(path: Path, preset: str, sets) -> list[str]:
+    """The `experiments.train` command of the run in `path`: resumed if it was started, else new from
+    `preset` with the overrides `sets` (shared by every runner in experiments/)."""
     command = [sys.executable, "-m", "experiments.train", "--out", str(path), "--no-progress"]
     if (path / "config.json").exists():
         return command + ["--resume"]
+    return command + ["--config", preset] + [arg for s in sets for arg in ("--set", s)]
+
+
+def train_command(out: Path, variant: str, seed: int) -> list[str]:
+    """The `experiments.train` command of one run (new or resumed)."""
     if variant in FINALS:
-        return command + ["--config", variant, "--set", f"seed={seed}"]
-    sets = [f"seed={seed}", *SCHEDULE, *VARIANTS[variant]]
-    return command + ["--config", "cpu"] + [arg for s in sets for arg in ("--set", s)]
+        return run_command(run_dir(out, variant, seed), variant, [f"seed={seed}"])
+    return run_command(run_dir(out, variant, seed), "cpu", [f"seed={seed}", *SCHEDULE, *VARIANTS[variant]])
 
 
 def finished(path: Path) -> bool:

@@ -27,13 +27,12 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import sys
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
-from experiments.study import baselines, finished, run_curve, train_all
+from experiments.study import baselines, finished, run_command, run_curve, train_all
 from mapping_jax.cli import exit_with_error
 
 
@@ -88,13 +87,9 @@ def budget_sets(env_steps: int) -> tuple[str, ...]:
 
 def train_command(out: Path, row: Row, seed: int, env_steps: int) -> list[str]:
     """The `experiments.train` command of one learned run (new or resumed)."""
-    path = run_dir(out, row, seed)
-    command = [sys.executable, "-m", "experiments.train", "--out", str(path), "--no-progress"]
-    if (path / "config.json").exists():
-        return command + ["--resume"]
     paper_row = (row.map, row.name) in PAPER  # the paper's schedule scaled to the budget; ours keeps its own
     sets = [f"seed={seed}", *row.sets, *(budget_sets(env_steps) if paper_row else ())]
-    return command + ["--config", row.preset] + [arg for s in sets for arg in ("--set", s)]
+    return run_command(run_dir(out, row, seed), row.preset, sets)
 
 
 def lawnmower(row: Row) -> dict:

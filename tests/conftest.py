@@ -1,6 +1,8 @@
-"""Shared helpers for the tests: small random map banks and rollouts."""
+"""Shared helpers for the tests: small random map banks, a coverage run directory, the compilation cache."""
 
 from __future__ import annotations
+
+import json
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +24,25 @@ def random_bank(params: EnvParams, n: int = 4, seed: int = 0) -> MapBank:
 def flat_heights(params: EnvParams, level: int) -> jnp.ndarray:
     x, y, _ = params.grid_shape
     return jnp.full((x, y), level, jnp.int32)
+
+
+def coverage_run(path, variant: str, seed: int, finished: bool = True):
+    """A run directory as `experiments.train --config coverage` leaves it, with an untrained policy
+    (`variant`: "collision_free" or "terminal"; `finished`: whether metrics.jsonl reached the total)."""
+    from agents.checkpoint import save_checkpoint
+    from agents.envs import make_env
+    from agents.networks import make_network
+    from agents.presets import get_config
+
+    config = get_config("coverage", env=dict(collision_free=variant == "collision_free"))
+    path.mkdir(parents=True)
+    (path / "config.json").write_text(config.to_json())
+    total = config.schedule.total_env_steps
+    (path / "metrics.jsonl").write_text(json.dumps({"env_steps": total if finished else total // 2}) + "\n")
+    env = make_env(config.env)
+    network = make_network(config.network, env.num_actions)
+    variables = network.init(jax.random.PRNGKey(seed), jnp.zeros((1,) + env.obs_shape))
+    save_checkpoint(path / "policy", dict(variables), {"iteration": 1}, tag=1)
 
 
 def pytest_configure(config):

@@ -2,17 +2,11 @@
 
 from __future__ import annotations
 
-import json
-
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from agents.checkpoint import save_checkpoint
-from agents.envs import make_env
 from agents.evaluation import coverage_entropy_left
-from agents.networks import make_network
-from agents.presets import get_config
+from conftest import coverage_run
 from experiments import coverage
 from mapping_jax import gridworld as gw
 
@@ -39,26 +33,13 @@ def test_entropy_left_follows_the_policy_and_vmap_equals_one_layout_at_a_time():
     np.testing.assert_array_equal(coverage_entropy_left(always_right, layouts, 15, 3, seed=1), left)
 
 
-def make_run(path, variant: str, seed: int, finished: bool = True):
-    """A run directory as `experiments.train --config coverage` leaves it (an untrained policy)."""
-    config = get_config("coverage", env=dict(collision_free=variant == "collision_free"))
-    path.mkdir(parents=True)
-    (path / "config.json").write_text(config.to_json())
-    total = config.schedule.total_env_steps
-    (path / "metrics.jsonl").write_text(json.dumps({"env_steps": total if finished else total // 2}) + "\n")
-    env = make_env(config.env)
-    network = make_network(config.network, env.num_actions)
-    variables = network.init(jax.random.PRNGKey(seed), jnp.zeros((1,) + env.obs_shape))
-    save_checkpoint(path / "policy", dict(variables), {"iteration": 1}, tag=1)
-
-
 def test_runner_commands_report_and_figure(tmp_path):
     command = coverage.train_command(tmp_path, "terminal", 3, ("total_env_steps=2000",))
     assert command[command.index("--config") + 1] == "coverage"
     assert "collision_free=false" in command and "seed=3" in command and "total_env_steps=2000" in command
     for variant in coverage.VARIANTS:
-        make_run(coverage.run_dir(tmp_path, variant, 0), variant, 0)
-    make_run(coverage.run_dir(tmp_path, "terminal", 1), "terminal", 1, finished=False)
+        coverage_run(coverage.run_dir(tmp_path, variant, 0), variant, 0)
+    coverage_run(coverage.run_dir(tmp_path, "terminal", 1), "terminal", 1, finished=False)
     assert "--resume" in coverage.train_command(tmp_path, "terminal", 1)
     assert not coverage.finished(coverage.run_dir(tmp_path, "terminal", 1))
     text = coverage.main(["--out", str(tmp_path), "--seeds", "0", "1", "--report"])

@@ -23,7 +23,7 @@ from agents.presets import get_config
 from agents.runs import training_maps
 from experiments import bench_speed
 from experiments import coverage
-from test_coverage_runner import make_run
+from conftest import coverage_run
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
@@ -39,7 +39,7 @@ def tiny_runs(root: Path) -> Path:
     row = bench_speed.measure(8, 1, batch=4, steps=5, numpy_steps=3, mesh=bench_speed.env_mesh(None))
     bench_speed.write_tables([row], {"batch": 4}, root / "speed")
     for variant in coverage.VARIANTS:
-        make_run(coverage.run_dir(root / "coverage", variant, 0), variant, 0)
+        coverage_run(coverage.run_dir(root / "coverage", variant, 0), variant, 0)
     run = root / "final" / "cpu_value_s0"
     run.mkdir(parents=True)
     config = get_config("cpu_value")
