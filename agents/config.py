@@ -270,6 +270,7 @@ class ScheduleConfig(_Part):
     eval_episodes: int = 40  # one episode per validation map (repeats if fewer maps)
     checkpoint_every_chunks: Optional[int] = 10  # None = only at the end
     keep_checkpoints: int = 2
+    devices: int = 1  # XLA devices the learner splits envs, replay and each batch over (data parallel)
 
     def rules(self):
         a, b = self.num_envs, self.env_steps_per_update
@@ -287,6 +288,8 @@ class ScheduleConfig(_Part):
             (self.checkpoint_every_chunks is None or self.checkpoint_every_chunks >= 1,
              "checkpoint_every_chunks must be >= 1 (None = only at the end)"),
             (self.keep_checkpoints >= 1, "keep_checkpoints must be >= 1"),
+            (self.devices >= 1, f"devices must be >= 1, got {self.devices}"),
+            (self.devices < 1 or a % self.devices == 0, f"num_envs={a} must be a multiple of devices={self.devices}"),
         ]
 
     @property
@@ -344,6 +347,8 @@ class TrainConfig:
             (not (replay.priority == "loss" and not self.network.rainbow), "priority='loss' needs algorithm='rainbow'"),
             (not (self.network.view == "egocentric_value" and env.kind != "mapping"),
              f"view='egocentric_value' needs the mapping env, got kind={env.kind!r}"),
+            (schedule.devices < 1 or replay.batch_size % schedule.devices == 0,
+             f"batch_size={replay.batch_size} must be a multiple of devices={schedule.devices}"),
             (schedule.learning_starts >= replay.batch_size,
              f"learning_starts={schedule.learning_starts} must be >= batch_size={replay.batch_size}"),
             (schedule.learning_starts <= replay.buffer_size,

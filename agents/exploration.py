@@ -46,11 +46,15 @@ def epsilon(config: ExplorationConfig, theta0: float, env_steps: Array, entropy:
 
 
 def act(key: Array, config: ExplorationConfig, theta0: float, q_fn: Callable[[Array | None], Array],
-        noisy: bool, env_steps: Array, entropy: Array, num_actions: int) -> tuple[Array, Array]:
+        noisy: bool, env_steps: Array, entropy: Array, num_actions: int,
+        shard: tuple[Array, int] | None = None) -> tuple[Array, Array]:
     """Epsilon-greedy actions in Q for a batch of B envs: (actions (B,) int32, epsilons (B,)).
 
     q_fn(noise_key or None) -> (B, A) Q-values; with `noisy` (Rainbow) the
-    noisy layers draw fresh noise while exploration is on.
+    noisy layers draw fresh noise while exploration is on. `shard` =
+    (first, total): these B envs are envs first..first+B-1 of a batch of
+    `total` split over devices; each gets the random numbers it would get in
+    the whole batch on one device.
     """
     key_noise, key_explore, key_random = jax.random.split(key, 3)
     if noisy:
@@ -60,6 +64,8 @@ def act(key: Array, config: ExplorationConfig, theta0: float, q_fn: Callable[[Ar
         q = q_fn(None)
     eps = epsilon(config, theta0, env_steps, entropy)
     num_envs = entropy.shape[0]
-    explore = jax.random.uniform(key_explore, (num_envs,)) < eps
-    random_action = jax.random.randint(key_random, (num_envs,), 0, num_actions)
+    first, total = (0, num_envs) if shard is None else shard
+    mine = lambda values: values if shard is None else jax.lax.dynamic_slice_in_dim(values, first, num_envs)
+    explore = mine(jax.random.uniform(key_explore, (total,))) < eps
+    random_action = mine(jax.random.randint(key_random, (total,), 0, num_actions))
     return jnp.where(explore, random_action, jnp.argmax(q, axis=-1)).astype(jnp.int32), eps

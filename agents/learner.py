@@ -18,6 +18,16 @@ and a target-net copy every `target_update_period` updates. A *chunk* is
 XLA:CPU runs convolution gradients 6-8x slower inside a while loop
 (lax.scan / fori_loop) than at the top level. In the rank scheme the host
 loop re-ranks the replay every `rank_every` updates.
+
+On an accelerator that reason does not hold: there (`make_train(scan=...)`)
+a chunk whose blocks all learn is one jitted lax.scan.
+
+Data parallel (`schedule.devices` = D > 1, `agents.devices`): each device
+steps, acts in and stores its num_envs / D envs (with the random numbers
+they get on one device), holds their replay columns and samples
+batch_size / D items from them; the gradients are averaged over devices, so
+the parameters, optimiser state and counters stay replicated. One device is
+the one-device learner unchanged.
 """
 
 from __future__ import annotations
@@ -34,10 +44,12 @@ from flax import struct
 
 from agents import exploration
 from agents.config import OptimiserConfig, TrainConfig
+from agents.devices import DataParallel, replicated_value, to_host
 from agents.envs import LearnerEnv
 from agents.losses import priority_signal, q_learning_loss
 from agents.networks import QNetwork, categorical_support, make_network
 from agents.replay import Batch, Replay, make_replay
+from mapping_jax.parallel import ENV_AXIS, env_mesh
 
 Array = jax.Array
 Variables = dict[str, Any]
@@ -58,7 +70,7 @@ class TrainState:
 
 
 class TrainFns(NamedTuple):
-    """What `make_train` returns. All functions are jitted."""
+    """What `make_train` returns. All functions are jitted (on `schedule.devices` devices)."""
 
     init: Callable[[Array], TrainState]
     chunk: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]
@@ -69,6 +81,9 @@ class TrainFns(NamedTuple):
     network: QNetwork
     env: LearnerEnv
     sample: Callable[[Array, Replay, Array], Batch]  # (key, replay, beta) -> Batch (for tests / inspection)
+    gradient_step: Callable[..., tuple]  # (variables, target, opt_state, updates, batch, key) -> (those four, (signal, stats))
+    put: Callable[[Any], TrainState]  # a host copy of a TrainState (a checkpoint) -> on the learner's devices
+    get: Callable[[Any], Any]  # learner arrays (a TrainState, metrics) -> a whole host (NumPy) copy on every process
     act_block: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]  # iterations, no updates
     train_block: Callable[[TrainState], tuple[TrainState, dict[str, Array]]]  # iterations + updates
 
@@ -88,10 +103,19 @@ def make_optimizer(config: OptimiserConfig, total_updates: int) -> optax.Gradien
     return adam
 
 
-def make_train(config: TrainConfig, env: LearnerEnv) -> TrainFns:
-    """Build the jitted init / block / chunk functions of `config` on `env`."""
+def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None) -> TrainFns:
+    """Build the jitted init / block / chunk functions of `config` on `env`.
+
+    `scan`: run a chunk's learning blocks as one lax.scan instead of a host
+    loop; default: on accelerators, not on the CPU (module docstring).
+    """
     schedule, optimiser, net_config = config.schedule, config.optimiser, config.network
-    num_envs = schedule.num_envs
+    num_envs, devices = schedule.num_envs, schedule.devices
+    sharded = devices > 1
+    local_envs = num_envs // devices  # envs per device
+    if sharded and jax.device_count() < devices:
+        raise ValueError(f"schedule.devices={devices} but JAX sees {jax.device_count()} device(s); on the CPU, "
+                         "`experiments.train` asks for them (or set jax_num_cpu_devices before JAX starts)")
     network = make_network(net_config, env.num_actions, config.env.network_env_params())
     optimizer = make_optimizer(optimiser, schedule.total_updates)
     replay_fns = make_replay(config, env)
@@ -101,6 +125,12 @@ def make_train(config: TrainConfig, env: LearnerEnv) -> TrainFns:
 
     def q_out(variables: Variables, obs: Array, noise_key: Array | None, **kwargs):
         return network.apply(variables, obs, noise_key=noise_key, **kwargs)
+
+    # Over devices (identities on one device): reductions, and this device's part of a whole-batch array.
+    psum = (lambda x: jax.lax.psum(x, ENV_AXIS)) if sharded else (lambda x: x)
+    pmean = (lambda x: jax.lax.pmean(x, ENV_AXIS)) if sharded else (lambda x: x)
+    first_env = lambda: jax.lax.axis_index(ENV_AXIS) * local_envs
+    mine = (lambda x: jax.lax.dynamic_slice_in_dim(x, first_env(), local_envs)) if sharded else (lambda x: x)
 
     def init(key: Array) -> TrainState:
         key, key_net, key_env = jax.random.split(key, 3)
@@ -128,20 +158,21 @@ def make_train(config: TrainConfig, env: LearnerEnv) -> TrainFns:
         obs = jax.vmap(env.observe)(ts.env_state)
         action, eps = exploration.act(
             key_act, config.exploration, theta0, lambda k: q_out(ts.variables, obs, k).q_values, net_config.rainbow,
-            ts.env_steps, jax.vmap(env.entropy)(ts.env_state), env.num_actions)
+            ts.env_steps, jax.vmap(env.entropy)(ts.env_state), env.num_actions,
+            shard=(first_env(), num_envs) if sharded else None)
         _, next_env, reward, terminated, truncated, info = jax.vmap(env.step)(
-            jax.random.split(key_step, num_envs), ts.env_state, action)
+            mine(jax.random.split(key_step, num_envs)), ts.env_state, action)
         replay = replay_fns.store(ts.replay, ts.env_state, reward, terminated, truncated, info)
         done = terminated | truncated
         episode_return = ts.episode_return + reward
-        at_end = lambda values: jnp.sum(jnp.where(done, values, 0))
+        at_end = lambda values: psum(jnp.sum(jnp.where(done, values, 0)))
         metrics = dict(
-            episodes=jnp.sum(done),
+            episodes=psum(jnp.sum(done)),
             **{name: at_end(info[name]) for name in env.episode_metrics},
-            episode_return=jnp.sum(jnp.where(done, episode_return, 0.0)),
-            collisions=jnp.sum(info["collision"]),
-            epsilon=jnp.mean(eps),
-            reward=jnp.mean(reward),
+            episode_return=at_end(episode_return),
+            collisions=psum(jnp.sum(info["collision"])),
+            epsilon=pmean(jnp.mean(eps)),
+            reward=pmean(jnp.mean(reward)),
         )
         ts = ts.replace(env_state=next_env, replay=replay, key=key, env_steps=ts.env_steps + num_envs,
                         iteration=ts.iteration + 1, episode_return=jnp.where(done, 0.0, episode_return))
@@ -163,25 +194,36 @@ def make_train(config: TrainConfig, env: LearnerEnv) -> TrainFns:
                                     optimiser.huber_delta)
         return loss, (dict(new_state), *aux)
 
-    def update(carry, key: Array, env_steps: Array):
-        """One gradient update on carry = (variables, target_variables, opt_state, updates, replay)."""
-        variables, target_variables, opt_state, updates, replay = carry
-        key_sample, key_noise = jax.random.split(key)
-        frac = jnp.minimum(env_steps.astype(jnp.float32) / schedule.total_env_steps, 1.0)  # beta annealing
-        beta = config.replay.beta0 + (1.0 - config.replay.beta0) * frac
-        batch = replay_fns.sample(key_sample, replay, beta)
+    def gradient_step(variables, target_variables, opt_state, updates, batch: Batch, key_noise: Array):
+        """One Adam step on a batch (this device's part of it; gradients averaged over devices).
+
+        Returns ((variables, target_variables, opt_state, updates), (priority signal (M,), stats)).
+        """
         grads, (new_state, q_sa, td, item_loss) = jax.grad(loss_fn, has_aux=True)(
             variables["params"], variables, target_variables, batch, jax.random.split(key_noise, 3))
-        loss_value = jnp.sum(batch.weight * item_loss) / config.replay.batch_size
+        if sharded:  # shard_map's autodiff has summed the replicated params' gradient over devices: the mean
+            grads = jax.tree.map(lambda g: g / devices, grads)
+        loss_value = psum(jnp.sum(batch.weight * item_loss)) / config.replay.batch_size
         param_updates, opt_state = optimizer.update(grads, opt_state, variables["params"])
         variables = {**variables, **new_state, "params": optax.apply_updates(variables["params"], param_updates)}
-        replay = replay_fns.update(replay, batch, priority_signal(config.replay.priority, td, q_sa, item_loss,
-                                                                   config.replay.q_floor))
         updates = updates + 1
         copy = (updates % optimiser.target_update_period) == 0
         target_variables = jax.tree.map(lambda t, o: jnp.where(copy, o, t), target_variables, variables)
-        q_mean = jnp.sum(batch.weight * q_sa) / jnp.maximum(jnp.sum(batch.weight), 1e-6)
-        return (variables, target_variables, opt_state, updates, replay), dict(loss=loss_value, q=q_mean)
+        q_mean = psum(jnp.sum(batch.weight * q_sa)) / jnp.maximum(psum(jnp.sum(batch.weight)), 1e-6)
+        signal = priority_signal(config.replay.priority, td, q_sa, item_loss, config.replay.q_floor)
+        return (variables, target_variables, opt_state, updates), (signal, dict(loss=loss_value, q=q_mean))
+
+    def update(carry, key: Array, env_steps: Array):
+        """One gradient update on carry = (variables, target_variables, opt_state, updates, replay)."""
+        *learner, replay = carry
+        key_sample, key_noise = jax.random.split(key)
+        if sharded:  # each device samples its own columns
+            key_sample = jax.random.fold_in(key_sample, jax.lax.axis_index(ENV_AXIS))
+        frac = jnp.minimum(env_steps.astype(jnp.float32) / schedule.total_env_steps, 1.0)  # beta annealing
+        beta = config.replay.beta0 + (1.0 - config.replay.beta0) * frac
+        batch = replay_fns.sample(key_sample, replay, beta)
+        learner, (signal, stats) = gradient_step(*learner, batch, key_noise)
+        return (*learner, replay_fns.update(replay, batch, signal)), stats
 
     def learn(ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
         """`updates_per_iteration` gradient updates (Python-unrolled, see the module docstring)."""
@@ -214,13 +256,42 @@ def make_train(config: TrainConfig, env: LearnerEnv) -> TrainFns:
     def rerank(ts: TrainState) -> TrainState:
         return ts.replace(replay=replay_fns.rerank(ts.replay))
 
-    jit_block = lambda learning, seeds: jax.jit(
-        (jax.vmap if seeds else (lambda f: f))(functools.partial(block, learning=learning)), donate_argnums=0)
-    blocks = {(learning, seeds): jit_block(learning, seeds) for learning in (False, True) for seeds in (False, True)}
-    reranks = {False: jax.jit(rerank, donate_argnums=0), True: jax.jit(jax.vmap(rerank), donate_argnums=0)}
+    k, per_block = schedule.iterations_per_update, schedule.updates_per_iteration
+
+    def crosses_rank(updates):
+        """Whether a learning block starting at `updates` does an update whose count is a multiple of rank_every."""
+        every = config.replay.rank_every
+        return (updates + per_block - 1) // every != (updates - 1) // every
+
+    def scan_chunk(ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
+        """A whole chunk of learning blocks as one lax.scan (for accelerators, see the module docstring)."""
+        def body(ts, _):
+            if rank_mode:
+                ts = jax.lax.cond(crosses_rank(ts.updates), rerank, lambda t: t, ts)
+            return block(ts, learning=True)
+
+        return jax.lax.scan(body, ts, None, length=schedule.iterations_per_chunk // k)
+
+    if scan is None:
+        scan = jax.default_backend() != "cpu"
+    state_fns = dict(act=functools.partial(block, learning=False), train=functools.partial(block, learning=True),
+                     scan=scan_chunk)
+    if sharded:
+        dp = DataParallel(env_mesh(devices), TrainState, init)
+        jitted = {name: dp.state_fn(fn) for name, fn in state_fns.items()} | {"rerank": dp.state_fn(rerank, False)}
+        init_fn, put, sample, step = dp.init, dp.put, dp.sample(replay_fns.sample), dp.gradient_step(gradient_step)
+        no_seeds = lambda *_: _raise(ValueError("vmapped seeds need schedule.devices=1"))
+        vmapped = dict(act=no_seeds, train=no_seeds, rerank=no_seeds, init=no_seeds)
+    else:
+        jitted = {name: jax.jit(fn, donate_argnums=0) for name, fn in (state_fns | {"rerank": rerank}).items()}
+        init_fn, put, sample, step = jax.jit(init), jax.device_put, jax.jit(replay_fns.sample), jax.jit(gradient_step)
+        vmapped = {name: jax.jit(jax.vmap(fn), donate_argnums=0) for name, fn in
+                   dict(act=state_fns["act"], train=state_fns["train"], rerank=rerank).items()}
+        vmapped["init"] = jax.jit(jax.vmap(init))
 
     def run_chunk(ts: TrainState, seeds: bool) -> tuple[TrainState, dict[str, Array]]:
-        """`iterations_per_chunk` iterations: a host loop over jitted blocks (the state stays on device).
+        """`iterations_per_chunk` iterations: a host loop over jitted blocks (the state stays on device),
+        or, with `scan` once every block of the chunk learns, one jitted lax.scan over them.
 
         Metrics have a trailing (iterations_per_chunk,) axis (after a seed axis
         when `seeds`); loss, q are repeated over their block's iterations,
@@ -228,43 +299,53 @@ def make_train(config: TrainConfig, env: LearnerEnv) -> TrainFns:
         learning block whose updates include a multiple of `rank_every`
         (counted on the host: all seeds do the same number of updates).
         """
-        k, per_block = schedule.iterations_per_update, schedule.updates_per_iteration
-        start, updates = jax.device_get((ts.iteration, ts.updates))
+        fns = vmapped if seeds else jitted
+        start, updates = replicated_value(ts.iteration), replicated_value(ts.updates)
         start, updates = (int(start[0]), int(updates[0])) if seeds else (int(start), int(updates))
-        collected = []
-        for first in range(start, start + schedule.iterations_per_chunk, k):
-            ready = min(first + k, config.buffer_rows) * num_envs >= schedule.learning_starts
-            last = updates + per_block - 1  # this block's updates: [updates, last]
-            if ready and rank_mode and last // config.replay.rank_every != (updates - 1) // config.replay.rank_every:
-                ts = reranks[seeds](ts)
-            ts, info = blocks[ready, seeds](ts)
-            updates += per_block if ready else 0
-            collected.append(info)
+        ready = lambda first: min(first + k, config.buffer_rows) * num_envs >= schedule.learning_starts
+        if scan and not seeds and ready(start):
+            ts, stacked = jitted["scan"](ts)  # leaves (blocks, k) per iteration, (blocks,) per block
+        else:
+            collected = []
+            for first in range(start, start + schedule.iterations_per_chunk, k):
+                if ready(first) and rank_mode and crosses_rank(updates):
+                    ts = fns["rerank"](ts)
+                ts, info = fns["train" if ready(first) else "act"](ts)
+                updates += per_block if ready(first) else 0
+                collected.append(info)
+            per_block_value = lambda name: name in ("loss", "q", "n_updates")
+            stacked = {name: jnp.stack([c[name] for c in collected], axis=-1 if per_block_value(name) else -2)
+                       for name in collected[0]}
 
-        def gather(name, *values):
+        def gather(name, v):  # v (..., blocks, k) per iteration, (..., blocks) per block
             if name in ("loss", "q"):  # one value per block -> repeated over its iterations
-                return jnp.repeat(jnp.stack(values, axis=-1), k, axis=-1)
+                return jnp.repeat(v, k, axis=-1)
             if name == "n_updates":  # counted on the block's first iteration
-                v = jnp.stack(values, axis=-1)[..., None]
-                v = jnp.pad(v, [(0, 0)] * (v.ndim - 1) + [(0, k - 1)])
-                return v.reshape(v.shape[:-2] + (-1,))
-            return jnp.concatenate(values, axis=-1)
+                v = jnp.pad(v[..., None], [(0, 0)] * v.ndim + [(0, k - 1)])
+            return v.reshape(v.shape[:-2] + (-1,))
 
-        return ts, {name: gather(name, *[c[name] for c in collected]) for name in collected[0]}
+        return ts, {name: gather(name, v) for name, v in stacked.items()}
 
     return TrainFns(
-        init=jax.jit(init),
-        rerank=reranks[False],
+        init=init_fn,
+        rerank=jitted["rerank"],
         chunk=functools.partial(run_chunk, seeds=False),
-        init_seeds=jax.jit(jax.vmap(init)),
+        init_seeds=vmapped["init"],
         chunk_seeds=functools.partial(run_chunk, seeds=True),
         greedy_q=jax.jit(lambda variables, obs: q_out(variables, obs, None).q_values),
         network=network,
         env=env,
-        sample=jax.jit(replay_fns.sample),
-        act_block=blocks[False, False],
-        train_block=blocks[True, False],
+        sample=sample,
+        gradient_step=step,
+        put=put,
+        get=to_host,
+        act_block=jitted["act"],
+        train_block=jitted["train"],
     )
+
+
+def _raise(error: Exception):
+    raise error
 
 
 def summarize_chunk(metrics: dict[str, Array], episode_metrics: tuple[str, ...]) -> dict[str, float]:

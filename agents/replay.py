@@ -42,6 +42,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from agents.config import TrainConfig
+from mapping_jax.parallel import ENV_AXIS
 
 Array = jax.Array
 
@@ -83,10 +84,14 @@ def _last_occurrence_values(indices: Array, values: Array) -> Array:
     return jnp.zeros_like(values).at[order].set(values[order[last_in_group]])
 
 
-def importance_weights(probabilities: Array, size: Array, beta: Array | float) -> Array:
-    """Eq. 22 normalised by the batch max: (N P(i))^-beta / max_j (N P(j))^-beta."""
+def importance_weights(probabilities: Array, size: Array, beta: Array | float, axis_name: str | None = None) -> Array:
+    """Eq. 22 normalised by the batch max: (N P(i))^-beta / max_j (N P(j))^-beta.
+
+    With `axis_name` (inside `jax.shard_map`), the max is over the whole batch of every device.
+    """
     weights = (size * probabilities) ** (-beta)
-    return weights / jnp.max(weights)
+    top = jnp.max(weights)
+    return weights / (top if axis_name is None else jax.lax.pmax(top, axis_name))
 
 
 def sum_tree_set(tree: Array, slots: Array, leaf_values: Array) -> Array:
@@ -159,7 +164,8 @@ def sum_tree_sample(tree: Array, key: Array, batch_size: int) -> tuple[Array, Ar
             jnp.where(level == 0, left + right, root),
         )
 
-    start = (jnp.ones((batch_size,), jnp.int32), u, jnp.zeros((batch_size,)), jnp.zeros((batch_size,)))
+    # *_like(u): under shard_map the carry varies over devices as u does
+    start = (jnp.ones_like(u, jnp.int32), u, jnp.zeros_like(u), jnp.zeros_like(u))
     nodes, _, mass, root = jax.lax.fori_loop(0, depth, descend, start)
     return nodes - num_leaves, mass / root
 
@@ -244,9 +250,18 @@ class ReplayFns(NamedTuple):
 
 
 def make_replay(config: TrainConfig, env) -> ReplayFns:
-    """The replay functions for `config` (replay and schedule parts) and a `agents.envs.LearnerEnv`."""
+    """The replay functions for `config` (replay and schedule parts) and a `agents.envs.LearnerEnv`.
+
+    With `schedule.devices` = D > 1 these are one device's part of a replay split
+    by env columns (`agents.learner` runs them under `jax.shard_map`): each
+    device stores its num_envs / D envs and samples batch_size / D items from
+    its own sum tree; the IS weights are normalised by the max over all devices.
+    """
     rc = config.replay
-    num_envs, rows_cap = config.schedule.num_envs, config.buffer_rows
+    devices = config.schedule.devices
+    num_envs, rows_cap = config.schedule.num_envs // devices, config.buffer_rows
+    batch_size = rc.batch_size // devices
+    axis_name = ENV_AXIS if devices > 1 else None
     num_slots = rows_cap * num_envs * 2
     num_leaves = num_leaves_for(num_slots)
     rank_mode = rc.scheme == "rank"
@@ -341,11 +356,11 @@ def make_replay(config: TrainConfig, env) -> ReplayFns:
         (it cancels in the normalisation). Items with P = 0 (only if nothing is
         sampleable) get weight 0.
         """
-        slot, prob = sum_tree_sample(replay.tree, key, rc.batch_size)  # (M,), (M,)
+        slot, prob = sum_tree_sample(replay.tree, key, batch_size)  # (M,), (M,)
         slot = jnp.minimum(slot, num_slots - 1)  # padding leaves are 0, never drawn; keeps gathers in range
         p_ok = prob > 0
         stored = (replay.count * num_envs).astype(jnp.float32)
-        weight = importance_weights(jnp.where(p_ok, prob, jnp.max(prob)), jnp.maximum(stored, 1.0), beta)
+        weight = importance_weights(jnp.where(p_ok, prob, jnp.max(prob)), jnp.maximum(stored, 1.0), beta, axis_name)
         row, column = slot // (2 * num_envs), slot % (2 * num_envs)
         env_index, illegal = column // 2, (column % 2) == 1
         rows = replay.rows

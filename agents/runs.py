@@ -32,10 +32,12 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from agents.checkpoint import CheckpointError, latest_checkpoint, load_latest, save_checkpoint
+from agents.checkpoint import CheckpointError, load_latest, save_checkpoint
 from agents.config import TrainConfig
 from agents.envs import make_env
+from agents.devices import replicated_value
 from agents.learner import make_train, summarize_chunk
 from agents.networks import QNetwork, make_network
 
@@ -180,57 +182,74 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
     evaluate = evaluate and val_maps is not None
     episode_metric = fns.env.episode_metrics[0]
 
+    # With several processes (jax.distributed) all of them train; the first alone writes files and validates.
+    writer = jax.process_index() == 0
     key = jax.random.PRNGKey(config.seed)
     if resuming:  # the state's structure is enough to load into (no need to build a fresh one)
         host_state, meta, path = load_latest(out / CHECKPOINT_DIR, jax.eval_shape(fns.init, key))
-        state = jax.device_put(host_state)
-        _truncate_lines(out / METRICS_FILE, meta["metrics_lines"])
-        _truncate_lines(out / EVAL_FILE, meta["eval_lines"])
+        state = fns.put(host_state)
+        if writer:
+            _truncate_lines(out / METRICS_FILE, meta["metrics_lines"])
+            _truncate_lines(out / EVAL_FILE, meta["eval_lines"])
         print(f"resumed from {path} at env step {meta['env_steps']}", flush=True)
     else:
         state = fns.init(key)
-        out.mkdir(parents=True, exist_ok=True)
-        for name in (METRICS_FILE, EVAL_FILE):
-            (out / name).unlink(missing_ok=True)
-    (out / CONFIG_FILE).write_text(config.to_json())  # only now: a failed resume leaves every file as it was
+        if writer:
+            out.mkdir(parents=True, exist_ok=True)
+            for name in (METRICS_FILE, EVAL_FILE):
+                (out / name).unlink(missing_ok=True)
+    if writer:  # only now: a failed resume leaves every file as it was
+        (out / CONFIG_FILE).write_text(config.to_json())
 
     def checkpoint(state) -> None:
-        iteration = int(jax.device_get(state.iteration))
-        meta = dict(iteration=iteration, env_steps=int(jax.device_get(state.env_steps)),
+        host = fns.get(state)  # every process takes part in gathering the state
+        if not writer:
+            return
+        iteration = int(host.iteration)
+        meta = dict(iteration=iteration, env_steps=int(host.env_steps),
                     metrics_lines=_count_lines(out / METRICS_FILE), eval_lines=_count_lines(out / EVAL_FILE))
-        save_checkpoint(out / CHECKPOINT_DIR, state, meta, tag=iteration, keep=schedule.keep_checkpoints)
-        save_checkpoint(out / POLICY_DIR, state.variables, meta, tag=iteration, keep=1)
+        save_checkpoint(out / CHECKPOINT_DIR, host, meta, tag=iteration, keep=schedule.keep_checkpoints)
+        save_checkpoint(out / POLICY_DIR, host.variables, meta, tag=iteration, keep=1)
         plot_run(out, episode_metric)
 
     def validation(env_steps: int) -> dict[str, Any]:
         t_eval = time.time()
-        result = validate(config, apply_fn, state.variables, val_maps)
+        result = validate(config, apply_fn, jax.tree.map(replicated_value, state.variables), val_maps)
         return dict(env_steps=env_steps, seconds=time.time() - t_eval, **result)
 
-    env_steps = int(jax.device_get(state.env_steps))
+    def time_is_up() -> bool:  # the first process's clock decides for all
+        late = deadline is not None and time.time() > deadline
+        if jax.process_count() == 1:
+            return late
+        from jax.experimental import multihost_utils
+
+        return bool(multihost_utils.broadcast_one_to_all(np.bool_(late)))
+
+    env_steps = int(replicated_value(state.env_steps))
     chunks_done = env_steps // schedule.env_steps_per_chunk
     deadline = None if minutes is None else time.time() + 60.0 * minutes
     record: dict[str, Any] = {}
     bar = tqdm(total=schedule.num_chunks * schedule.env_steps_per_chunk, initial=env_steps, unit="step",
-               disable=not progress, dynamic_ncols=True, desc=config.name)
-    last_saved = chunks_done
+               disable=not (progress and writer), dynamic_ncols=True, desc=config.name)
+    last_saved = chunks_done if resuming else -1  # the chunk count at the last checkpoint (-1: none yet)
     every = schedule.eval_every_env_steps
     last_value = "-"  # the episode metric of the last chunk in which episodes ended (most chunks end none)
     try:
         while chunks_done < schedule.num_chunks:
-            if deadline is not None and time.time() > deadline:
+            if time_is_up():
                 bar.write(f"time budget of {minutes} min reached")
                 break
             t0 = time.time()
             state, metrics = fns.chunk(state)
-            summary = summarize_chunk(metrics, fns.env.episode_metrics)
+            summary = summarize_chunk(fns.get(metrics), fns.env.episode_metrics)
             elapsed = time.time() - t0
             chunks_done += 1
             env_steps = chunks_done * schedule.env_steps_per_chunk
-            record = dict(env_steps=env_steps, updates=int(jax.device_get(state.updates)), chunk_seconds=elapsed,
+            record = dict(env_steps=env_steps, updates=int(replicated_value(state.updates)), chunk_seconds=elapsed,
                           env_steps_per_s=schedule.env_steps_per_chunk / elapsed,
                           updates_per_s=summary["updates_in_chunk"] / elapsed, **summary)
-            _append_json(out / METRICS_FILE, record)
+            if writer:
+                _append_json(out / METRICS_FILE, record)
             bar.update(schedule.env_steps_per_chunk)
             if math.isfinite(summary[episode_metric]):
                 last_value = f"{summary[episode_metric]:.2f}"
@@ -238,7 +257,7 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
                             **{episode_metric: last_value}, eps=f"{summary['epsilon']:.2f}",
                             loss=f"{summary['loss']:.3f}")
             previous = env_steps - schedule.env_steps_per_chunk
-            if evaluate and every is not None and env_steps // every > previous // every:
+            if writer and evaluate and every is not None and env_steps // every > previous // every:
                 result = validation(env_steps)
                 _append_json(out / EVAL_FILE, result)
                 bar.write(f"[eval @ {env_steps}] litter after 50: {result['after_50']['mean']:.1f}, "
@@ -250,9 +269,9 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
         print("interrupted: the state of the last completed chunk is saved", flush=True)
     finally:
         bar.close()
-    if chunks_done != last_saved or not latest_checkpoint(out / CHECKPOINT_DIR):
+    if chunks_done != last_saved:
         checkpoint(state)
-    if chunks_done >= schedule.num_chunks and evaluate:
+    if writer and chunks_done >= schedule.num_chunks and evaluate:
         final = validation(env_steps)
         (out / "final_eval.json").write_text(json.dumps(final, indent=1))
         print(f"final validation: after 50 steps {final['after_50']['mean']:.1f}, "

@@ -3,8 +3,9 @@
     python -m experiments.bench_finite [--steps 10000000] [--batch 1024] [--devices 2]
 
 Rolls random actions (a few out of range, which count as illegal) through
-`step_auto_reset` in both presets, on the shipped real maps and on generated
-maps (`TerrainGenerator`), the total split evenly over the four. After every
+`step_auto_reset` in both presets, on the shipped real maps and on 2048
+maps drawn from `TerrainGenerator` (`map_sources`), the total split evenly
+over the four. After every
 step it checks, for every env (on device, so the check costs little):
 
 * reward, belief, entropy and observation are finite, and the observation lies in [-1, 1];
@@ -34,7 +35,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mapping_jax import env  # noqa: E402
-from mapping_jax.maps import TerrainGenerator, default_bank  # noqa: E402
+from mapping_jax.maps import MapBank, TerrainGenerator, default_bank  # noqa: E402
 from mapping_jax.parallel import env_mesh, shard_over_envs  # noqa: E402
 from mapping_jax.sensor import binary_entropy  # noqa: E402
 from mapping_jax.types import EnvParams, EnvState  # noqa: E402
@@ -105,8 +106,25 @@ def health_rollout(params: EnvParams, maps, batch: int, n_steps: int, seed: int 
             "seconds": seconds}
 
 
-def map_sources(params: EnvParams) -> dict[str, object]:
-    return {"real": default_bank(params), "generated": TerrainGenerator.from_params(params)}
+GENERATED_MAPS = 2048
+
+
+MAP_SOURCES = ("real", "generated")
+
+
+def map_source(params: EnvParams, name: str, seed: int = 0):
+    """"real": the shipped real maps; "generated": `GENERATED_MAPS` maps drawn from `TerrainGenerator` before
+    the rollout.
+
+    Drawing a map at every reset inside the rollout would draw one for every
+    env at every step: a vmapped auto-reset computes the reset everywhere and
+    keeps it where an episode ended.
+    """
+    if name == "real":
+        return default_bank(params)
+    generator = TerrainGenerator.from_params(params)
+    keys = jax.random.split(jax.random.key(seed + 1), GENERATED_MAPS)
+    return MapBank(jax.jit(jax.vmap(lambda k: generator.sample(k).heights))(keys))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,8 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     failed = False
     for preset in ("large", "small"):
         params = EnvParams.preset(preset)
-        for name, maps in map_sources(params).items():
-            r = health_rollout(params, maps, batch, n_steps, mesh=mesh)
+        for name in MAP_SOURCES:
+            r = health_rollout(params, map_source(params, name), batch, n_steps, mesh=mesh)
             failed |= any(r[p] for p in PROBLEMS) or not r["entropy_gap"] < ENTROPY_TOLERANCE
             print(f"{preset:<6} {name:<9} {r['steps']:>11,} {r['episodes']:>9,} {r['non_finite']:>10} "
                   f"{r['obs_outside_box']:>8} {r['count_mismatch']:>9} {r['entropy_gap']:>13.2e} "

@@ -4,6 +4,9 @@
     python -m experiments.train --config cpu --out runs/cpu --resume          # continue exactly
     python -m experiments.train --config tiny --steps 4000 --set lr=3e-4 --set torso=deep --out runs/t
     python -m experiments.train --config coverage --out runs/coverage          # the 2D coverage gridworld
+    python -m experiments.train --config cpu --out runs/cpu2 --devices 2       # data parallel, 2 devices
+    python -m experiments.train --config cpu --out runs/c --devices 2 --coordinator host0:1234 \
+        --num-processes 2 --process-id I                                       # 2 processes (run both)
 
 `--set KEY=VALUE` overrides a config field: `part.field` (`replay.n_step=5`),
 or a field name only one part has (`lr`, `torso`); `none` switches off a
@@ -21,6 +24,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import jax
+
 from agents.checkpoint import CheckpointError, checkpoints_newest_first
 from agents.config import TrainConfig
 from agents.overrides import apply_overrides
@@ -29,6 +34,7 @@ from agents.presets import PRESETS, get_config
 from agents.replay import bytes_per_transition
 from agents.runs import CHECKPOINT_DIR, CONFIG_FILE, load_config, train, training_maps
 from mapping_jax.cli import exit_with_error, plain_warnings
+from mapping_jax.parallel import ask_cpu_devices, start_processes
 
 
 def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
@@ -49,6 +55,9 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
         config = load_config(out)
         if args.config and args.config != config.name:
             raise ValueError(f"--resume: {out} holds a {config.name!r} run, not {args.config!r}")
+        if args.devices is not None and args.devices != config.schedule.devices:
+            raise ValueError(f"--resume: {out} was trained on {config.schedule.devices} device(s); it continues on "
+                             f"as many (its replay is split that way), not on {args.devices}")
         resuming = True
     else:
         if args.resume and not args.config:
@@ -65,6 +74,8 @@ def resolve_config(args: argparse.Namespace) -> tuple[TrainConfig, bool]:
         overrides.append(f"schedule.total_env_steps={args.steps}")
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
+    if args.devices is not None:
+        overrides.append(f"schedule.devices={args.devices}")
     if overrides:
         config = apply_overrides(config, overrides)
     return config, resuming
@@ -78,9 +89,17 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, help="total env steps (overrides total_env_steps)")
     parser.add_argument("--minutes", type=float, help="wall-clock budget of this invocation; stops at a chunk boundary")
     parser.add_argument("--seed", type=int)
+    parser.add_argument("--devices", type=int, help="XLA devices to learn on, data parallel (schedule.devices; "
+                        "on the CPU one per core at most)")
     parser.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     parser.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a config field, e.g. replay.n_step=5 or lr=1e-4 (repeatable)")
     parser.add_argument("--no-eval", action="store_true", help="skip the periodic validation")
+    parser.add_argument("--coordinator", metavar="HOST:PORT", help="several processes (jax.distributed): "
+                        "process 0's address; with --num-processes and --process-id")
+    parser.add_argument("--num-processes", type=int)
+    parser.add_argument("--process-id", type=int)
+    parser.add_argument("--distributed", action="store_true", help="several processes, their settings read from "
+                        "the cluster's environment (SLURM and similar), as jax.distributed.initialize() does")
     parser.add_argument("--no-progress", action="store_true")
     return parser
 
@@ -94,6 +113,18 @@ def main(argv: list[str] | None = None) -> None:
         config, resuming = resolve_config(args)
     except (ValueError, FileExistsError) as error:
         exit_with_error(error)
+    devices = config.schedule.devices
+    several = args.distributed or any(v is not None for v in (args.coordinator, args.num_processes, args.process_id))
+    if several:  # before JAX's first computation; each process brings its own devices
+        try:
+            start_processes(args.coordinator, args.num_processes, args.process_id)
+        except ValueError as error:
+            exit_with_error(error)
+        if devices != jax.device_count():
+            exit_with_error(f"schedule.devices={devices}, but the {jax.process_count()} processes have "
+                            f"{jax.device_count()} devices in all: pass --devices {jax.device_count()}")
+    elif devices > 1:
+        ask_cpu_devices(devices)
     print(config.to_json(), flush=True)
     env = make_env(config.env, training_maps(config)[0])
     size = bytes_per_transition(config, env)

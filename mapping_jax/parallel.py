@@ -29,6 +29,37 @@ def cpu_devices_flag(n: int | None = None) -> None:
         os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
 
 
+def ask_cpu_devices(n: int) -> None:
+    """Have the CPU show up as `n` XLA devices (the `jax_num_cpu_devices` option).
+
+    Takes effect only before JAX's first computation; once JAX runs, it does
+    nothing (code that needs n devices checks `jax.device_count()`).
+    """
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:  # the backend is already initialised
+        pass
+
+
+def start_processes(coordinator: str | None = None, num_processes: int | None = None,
+                    process_id: int | None = None) -> None:
+    """Join a run of several processes (`jax.distributed.initialize`), on one host or several.
+
+    With no arguments the settings come from the environment, as on SLURM and
+    similar clusters. On the CPU the processes talk through gloo collectives.
+    Call before JAX's first computation. Raises ValueError on settings that
+    do not fit together.
+    """
+    given = [coordinator is not None, num_processes is not None, process_id is not None]
+    if any(given) and not all(given):
+        raise ValueError("a coordinator address, the number of processes and this process's id go together: "
+                         "give all three or none (none: read from the cluster's environment)")
+    if num_processes is not None and not 0 <= process_id < num_processes:
+        raise ValueError(f"process id must be in 0..{num_processes - 1}, got {process_id}")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator, num_processes, process_id)
+
+
 def env_mesh(n_devices: int | None = None) -> jax.sharding.Mesh:
     """A 1-D mesh over the first `n_devices` local devices (default: all), axis name "envs".
 

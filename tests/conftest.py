@@ -5,12 +5,15 @@ from __future__ import annotations
 import json
 
 import jax
-import jax.numpy as jnp
-import numpy as np
-import pytest
 
-from mapping_jax.maps.bank import MapBank
-from mapping_jax.types import EnvParams
+jax.config.update("jax_num_cpu_devices", 2)  # the data-parallel learner's tests; everything else uses device 0
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from mapping_jax.maps.bank import MapBank  # noqa: E402
+from mapping_jax.types import EnvParams  # noqa: E402
 
 
 def random_bank(params: EnvParams, n: int = 4, seed: int = 0) -> MapBank:

@@ -6,14 +6,14 @@ import jax
 import jax.numpy as jnp
 import pytest
 
-from experiments.bench_finite import ENTROPY_TOLERANCE, PROBLEMS, health_rollout, map_sources, step_problems
+from experiments.bench_finite import ENTROPY_TOLERANCE, PROBLEMS, health_rollout, map_source, step_problems
 from mapping_jax import env
 from mapping_jax.types import EnvParams
 
 
 def test_the_checks_see_each_kind_of_damage():
     params = EnvParams.large()
-    obs, state = env.reset(jax.random.key(0), params, map_sources(params)["real"])
+    obs, state = env.reset(jax.random.key(0), params, map_source(params, "real"))
     reward = jnp.float32(0.0)
     clean = step_problems(obs, state, reward, params)
     assert not any(bool(clean[p]) for p in PROBLEMS) and float(clean["entropy_gap"]) < ENTROPY_TOLERANCE
@@ -27,7 +27,7 @@ def test_the_checks_see_each_kind_of_damage():
 
 def test_short_random_rollouts_are_finite_and_consistent():
     params = EnvParams.large(max_steps=40)  # several episodes (and auto-resets) per env
-    result = health_rollout(params, map_sources(params)["real"], batch=4, n_steps=100)
+    result = health_rollout(params, map_source(params, "real"), batch=4, n_steps=100)
     assert result["episodes"] >= 4 * 2 and result["steps"] == 400
     assert {p: result[p] for p in PROBLEMS} == {p: 0 for p in PROBLEMS}
     assert result["entropy_gap"] < ENTROPY_TOLERANCE
@@ -38,5 +38,5 @@ def test_short_random_rollouts_are_finite_and_consistent():
 @pytest.mark.parametrize("maps", ["real", "generated"])
 def test_long_random_rollouts_are_finite_and_consistent(preset, maps):
     params = EnvParams.preset(preset)
-    result = health_rollout(params, map_sources(params)[maps], batch=64, n_steps=2_000)
+    result = health_rollout(params, map_source(params, maps), batch=64, n_steps=2_000)
     assert {p: result[p] for p in PROBLEMS} == {p: 0 for p in PROBLEMS} and result["entropy_gap"] < ENTROPY_TOLERANCE

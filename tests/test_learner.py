@@ -187,6 +187,22 @@ def test_rank_scheme_reranks_every_rank_every_updates():
     assert len(np.unique(leaves[leaves > 0])) > 10, "a re-rank gave distinct ranks"
 
 
+def test_a_chunk_as_one_lax_scan_equals_the_host_loop():
+    """The accelerator form of a chunk (`make_train(scan=True)`), re-ranks included, run on the CPU."""
+    config, loop = small_fns("scheme=rank", "rank_every=4")
+    scanned = make_train(config, coverage_env(config.env, SMALL), scan=True)
+    ts, _ = loop.chunk(loop.init(jax.random.PRNGKey(0)))  # the first chunk starts before learning: host loop
+    copy = lambda tree: jax.tree.map(jnp.copy, tree)
+    a, metrics_a = loop.chunk(copy(ts))
+    b, metrics_b = scanned.chunk(copy(ts))
+    assert scanned.train_block._cache_size() == 0 and scanned.rerank._cache_size() == 0  # it ran as one scan
+    assert int(a.updates) == int(b.updates) == 33
+    for name in metrics_a:
+        np.testing.assert_allclose(np.asarray(metrics_a[name]), np.asarray(metrics_b[name]), rtol=1e-4, atol=1e-6)
+    for x, y in zip(jax.tree.leaves((a.variables, a.replay)), jax.tree.leaves((b.variables, b.replay)), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+
+
 def test_staggered_starts_truncate_the_first_episodes_at_different_times(trained):
     config, fns = small_fns("stagger_starts=true", "num_envs=8", "env_steps_per_update=8")
     ts = fns.init(jax.random.PRNGKey(3))
