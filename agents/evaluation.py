@@ -366,6 +366,25 @@ def record_episode(
     return np.asarray(state.heights), np.asarray(state.litter), beliefs, positions
 
 
+def oscillation_steps(positions: np.ndarray, window: int, max_revisits: int = 5) -> np.ndarray:
+    """(E, T + 1) bool: after t steps, the breaker's condition holds (`agents.policies.oscillating`).
+
+    positions: (E, T + 1, 3) voxels after t steps (`Results.positions`); the
+    window holds the positions after the last `window` steps, the current one
+    included (`EnvParams.breaker_window`): the condition is that one of them
+    occurs more than max_revisits + 1 times. For Figure 13 and for counting
+    how often a policy without the breaker gets stuck.
+    """
+    positions = np.asarray(positions)
+    episodes, length, _ = positions.shape
+    stuck = np.zeros((episodes, length), bool)
+    for t in range(length):
+        recent = positions[:, max(0, t - window + 1): t + 1]  # (E, w, 3)
+        same = np.all(recent[:, :, None, :] == recent[:, None, :, :], axis=-1)  # (E, w, w)
+        stuck[:, t] = (same.sum(axis=2) - 1 > max_revisits).any(axis=1)
+    return stuck
+
+
 # ---------------------------------------------------------------------------
 # Periodic validation of a training run
 # ---------------------------------------------------------------------------

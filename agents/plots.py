@@ -208,6 +208,36 @@ def plot_trajectory_snapshots(
     return Path(path)
 
 
+def plot_oscillation(heights: np.ndarray, litter: np.ndarray, paths: Mapping[str, np.ndarray], first: int,
+                     last: int, path: str | Path, title: str | None = None) -> Path:
+    """Figure 13: one panel per policy (e.g. without and with the breaker) of the same episode.
+
+    paths: name -> (T + 1, 3) positions after t steps; steps first..last are
+    drawn in colour (earlier ones grey), with the cells visited at least
+    three times in that span ringed and counted.
+    """
+    fig, axes = plt.subplots(1, len(paths), figsize=(3.6 * len(paths), 3.8), squeeze=False)
+    for ax, (name, positions) in zip(axes[0], paths.items()):
+        positions = np.asarray(positions)
+        _ground_truth(ax, np.asarray(heights), np.asarray(litter))
+        ax.plot(positions[: first + 1, 0], positions[: first + 1, 1], color="0.55", lw=0.8)
+        span = positions[first: last + 1]
+        ax.plot(span[:, 0], span[:, 1], color="crimson", lw=1.2)
+        ax.plot(span[-1, 0], span[-1, 1], "o", color="crimson", ms=4)
+        cells, counts = np.unique(span[:, :2], axis=0, return_counts=True)
+        hot = cells[counts >= 3]
+        ax.scatter(hot[:, 0], hot[:, 1], s=60, facecolors="none", edgecolors="navy", linewidths=1.0)
+        ax.set_title(f"{name}\nsteps {first}-{last}: {len(hot)} cells visited 3+ times", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return Path(path)
+
+
 def _stepped_surface(heights: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Vertices of a blocky surface: every cell a flat square top, walls between cells.
 

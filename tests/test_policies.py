@@ -248,6 +248,35 @@ def test_oscillating_condition_is_exact():
     assert not bool(oscillating(empty))  # empty rows (-1) never count
 
 
+def test_oscillation_steps_on_a_path_is_the_breaker_condition_on_each_window():
+    """`evaluation.oscillation_steps` (NumPy, for analysis) == `oscillating` on the env's window after each step."""
+    from agents.evaluation import oscillation_steps
+
+    rng = np.random.default_rng(0)
+    steps = rng.integers(-1, 2, size=(3, 120, 2))  # lazy random walks on a 4 x 4 patch: they revisit a lot
+    positions = np.concatenate([np.clip(np.cumsum(steps, axis=1), 0, 3), np.full((3, 120, 1), 14)], axis=-1)
+    window = 22
+    stuck = oscillation_steps(positions, window)
+    check = jax.jit(jax.vmap(oscillating))
+    for e in range(3):
+        histories = np.full((120, window, 3), -1, np.int32)  # after t steps: positions t, t-1, ... (most recent first)
+        for t in range(120):
+            recent = positions[e, max(0, t - window + 1): t + 1][::-1]
+            histories[t, : len(recent)] = recent
+        np.testing.assert_array_equal(stuck[e], np.asarray(check(jnp.asarray(histories))))
+    assert 0 < stuck.mean() < 1
+
+
+def test_figure_13_draws_both_paths(tmp_path):
+    from agents.plots import plot_oscillation
+
+    rng = np.random.default_rng(1)
+    walk = lambda: np.concatenate([np.clip(np.cumsum(rng.integers(-1, 2, (60, 2)), 0), 0, 7), np.full((60, 1), 14)], 1)
+    heights, litter = rng.integers(0, 9, (8, 8)), rng.random((8, 8)) < 0.1
+    out = plot_oscillation(heights, litter, {"without": walk(), "with": walk()}, 10, 40, tmp_path / "f13.png")
+    assert out.stat().st_size > 5000
+
+
 def constant_policy(action: int) -> Policy:
     return Policy(init=lambda k, s, p: jnp.zeros((), jnp.int32),
                   act=lambda k, o, s, c, p: (jnp.int32(action), c + 1), name="const")
