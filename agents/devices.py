@@ -13,6 +13,14 @@ pmax, the gradient mean); `DataParallel` runs those functions under
 
 With several processes the mesh spans all their devices; `to_host` and
 `replicated_value` read the learner's arrays on each process.
+
+On a CPU mesh every call waits for its result before returning. With
+JAX's asynchronous dispatch, a host loop queues many sharded programs at
+once, and XLA:CPU's in-process all-reduce then deadlocks (one device's
+program waits in the rendezvous for the other device, which never gets a
+thread): the learner's 250-block chunks at `cpu_value` size did so within
+the first chunk in each of three tries. Waiting costs the overlap of dispatch with
+compute, well under 1 ms of a ~40 ms block.
 """
 
 from __future__ import annotations
@@ -34,6 +42,7 @@ class DataParallel:
 
     def __init__(self, mesh: jax.sharding.Mesh, state_type: type, init: Callable) -> None:
         self.mesh = mesh
+        self.wait = mesh.devices.flat[0].platform == "cpu"  # see the module docstring
         self.specs = state_type(variables=WHOLE, target_variables=WHOLE, opt_state=WHOLE, env_state=SPLIT,
                                 replay=SPLIT, key=WHOLE, env_steps=WHOLE, updates=WHOLE, iteration=WHOLE,
                                 episode_return=SPLIT)
@@ -51,8 +60,18 @@ class DataParallel:
         """A host copy of a TrainState (a checkpoint) onto the mesh, split and replicated as the learner has it."""
         return jax.device_put(host_state, self.shardings)
 
-    def _map(self, fn: Callable, in_specs, out_specs) -> Callable:
-        return jax.shard_map(fn, mesh=self.mesh, in_specs=in_specs, out_specs=out_specs)
+    def _jit(self, fn: Callable, in_specs, out_specs, **jit_options) -> Callable:
+        """jit(shard_map(fn)); on a CPU mesh each call blocks until its result is ready."""
+        mapped = jax.jit(jax.shard_map(fn, mesh=self.mesh, in_specs=in_specs, out_specs=out_specs), **jit_options)
+        if not self.wait:
+            return mapped
+
+        def call(*args):
+            return jax.block_until_ready(mapped(*args))
+
+        call.lower = mapped.lower  # for XLA's cost analysis (`experiments.bench_train`)
+        call._cache_size = mapped._cache_size
+        return call
 
     def state_fn(self, fn: Callable, metrics: bool = True) -> Callable:
         """Jitted (state donated) `fn(ts) -> (ts, metrics)` (or `-> ts`) run on each device's part of ts."""
@@ -64,7 +83,7 @@ class DataParallel:
             return (stacked(out[0]), out[1]) if metrics else stacked(out)
 
         out_specs = (self.specs, WHOLE) if metrics else self.specs
-        return jax.jit(self._map(run, (self.specs,), out_specs), donate_argnums=0)
+        return self._jit(run, (self.specs,), out_specs, donate_argnums=0)
 
     def sample(self, sample: Callable) -> Callable:
         """(key, stacked replay, beta) -> each device's batch_size / D items, one device's after another
@@ -73,12 +92,12 @@ class DataParallel:
             key = jax.random.fold_in(key, jax.lax.axis_index(ENV_AXIS))
             return sample(key, jax.tree.map(lambda x: x[0], replay), beta)
 
-        return jax.jit(self._map(own, (WHOLE, SPLIT, WHOLE), SPLIT))
+        return self._jit(own, (WHOLE, SPLIT, WHOLE), SPLIT)
 
     def gradient_step(self, step: Callable) -> Callable:
         """(variables, target, opt_state, updates, batch split as `sample` returns it, key) -> as `step`."""
         learner = (WHOLE,) * 4
-        return jax.jit(self._map(step, (*learner, SPLIT, WHOLE), (learner, (SPLIT, WHOLE))))
+        return self._jit(step, (*learner, SPLIT, WHOLE), (learner, (SPLIT, WHOLE)))
 
 
 def replicated_value(x: jax.Array) -> np.ndarray:
