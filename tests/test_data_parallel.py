@@ -16,6 +16,7 @@ import pytest
 from agents.checkpoint import load_checkpoint, save_checkpoint
 from agents.envs import coverage_env
 from agents.learner import make_train
+from agents.replay import sum_tree_build
 from tests.test_learner import SMALL, small_config
 
 pytestmark = pytest.mark.skipif(jax.device_count() < 2, reason="needs 2 XLA devices (conftest asks for them)")
@@ -59,8 +60,11 @@ def test_two_devices_act_and_store_like_one(one_and_two):
 def test_a_gradient_step_on_a_split_batch_is_the_step_on_the_whole_batch(one_and_two):
     config, one, two = one_and_two
     ts = one.init(jax.random.PRNGKey(2))
-    for learning in [False] * 8 + [True] * 10:  # some updates: priorities that differ
-        ts, _ = one.block(ts, learning)
+    for _ in range(10):
+        ts, _ = one.act_block(ts)
+    leaves = ts.replay.tree.shape[0] // 2  # priorities that differ: random leaves where the slot is sampleable
+    priority = ts.replay.tree[leaves:] * jax.random.uniform(jax.random.PRNGKey(6), (leaves,), minval=0.1)
+    ts = ts.replace(replay=ts.replay.replace(tree=sum_tree_build(priority, leaves)))
     batch = one.sample(jax.random.PRNGKey(3), ts.replay, 0.5)  # 16 items; each device gets 8
     assert float(batch.weight.min()) < 1.0  # PER weights that differ between the halves
     learner = (ts.variables, ts.target_variables, ts.opt_state, ts.updates)
