@@ -1,13 +1,16 @@
-"""The learning study: variants of the `cpu` preset, several seeds each, one table.
+"""The learning study: variants of the learner, several seeds each, one table.
 
     python -m experiments.study --out runs/study --variants global egocentric --seeds 0 1
-    python -m experiments.study --out runs/study --report            # the table only
+    python -m experiments.study --out runs/study --variants global egocentric --seeds 0 1 --report  # the table only
 
-Every variant is the `cpu` preset with a few `--set` overrides (`VARIANTS`)
-and the study schedule (`SCHEDULE`, the same env-step budget for every
-variant); a finalist (`FINALS`) is a preset on its own full schedule:
+A variant (`VARIANTS`) is a preset with a few `--set` overrides: the first
+study's are the `cpu` preset on one 600k-env-step schedule (`SCHEDULE`);
+the finalists are presets on their own full schedule,
 
     python -m experiments.study --out runs/final --variants cpu_value --seeds 0 1 2 --jobs 3
+
+and the later ones change one thing in the finalist `cpu_value` (same
+schedule, so its seeds are the control).
 
 Each (variant, seed) is one `experiments.train` run in
 `OUT/<variant>_s<seed>`: finished runs are skipped, interrupted ones resume
@@ -38,6 +41,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -45,19 +49,37 @@ from mapping_jax.cli import exit_with_error
 
 STEPS = (25, 50, 100, 200, 350, 400)
 
-# The study budget: 600k env steps with the cpu preset's schedule scaled to it.
+# The first study's budget: 600k env steps with the cpu preset's schedule scaled to it.
 SCHEDULE = ("total_env_steps=600000", "theta_decay_steps=300000", "exploration_off_step=480000",
             "eval_every_env_steps=100000")
 
-VARIANTS: dict[str, tuple[str, ...]] = {
-    "global": (),  # the cpu preset as it is
-    "egocentric": ("view=egocentric",),
-    "ego_stagger": ("view=egocentric", "stagger_starts=true"),
-    "ego_value": ("view=egocentric_value", "stagger_starts=true"),  # plus the value channel
+
+class Variant(NamedTuple):
+    preset: str  # the `experiments.train --config` preset
+    sets: tuple[str, ...] = ()  # its `--set` overrides
+
+
+VARIANTS: dict[str, Variant] = {
+    # The first study: the cpu preset on the 600k schedule.
+    "global": Variant("cpu", SCHEDULE),  # the cpu preset as it is
+    "egocentric": Variant("cpu", (*SCHEDULE, "view=egocentric")),
+    "ego_stagger": Variant("cpu", (*SCHEDULE, "view=egocentric", "stagger_starts=true")),
+    "ego_value": Variant("cpu", (*SCHEDULE, "view=egocentric_value", "stagger_starts=true")),  # plus the value channel
+    # Finalists: presets on their own (full) schedule.
+    "cpu_value": Variant("cpu_value"),
+    "cpu_value_2h": Variant("cpu_value_2h"),
+    # cpu_value with one change, on its schedule (720k env steps, so the 3 cpu_value seeds are the control).
+    "value_h100": Variant("cpu_value", ("entropy_divisor=100",)),  # less entropy reward (the paper's h = 100)
+    "value_gamma99": Variant("cpu_value", ("gamma=0.99",)),  # a longer horizon
+    "value_gan150": Variant("cpu_value", ("generated_maps=150",)),  # 67 real + 150 GAN training maps (the paper: 220)
 }
 
-# Finalists: presets trained on their own (full) schedule, `--config NAME` and the seed only.
-FINALS = ("cpu_value", "cpu_value_2h")
+
+def overrides(variant: str) -> str:
+    """How a variant differs from its preset, for the table."""
+    preset, sets = VARIANTS[variant]
+    extra = [s for s in sets if s not in SCHEDULE]
+    return " ".join([f"{preset} preset", *(["study schedule"] if SCHEDULE[0] in sets else []), *extra])
 
 
 def run_dir(out: Path, variant: str, seed: int) -> Path:
@@ -75,9 +97,8 @@ def run_command(path: Path, preset: str, sets) -> list[str]:
 
 def train_command(out: Path, variant: str, seed: int) -> list[str]:
     """The `experiments.train` command of one run (new or resumed)."""
-    if variant in FINALS:
-        return run_command(run_dir(out, variant, seed), variant, [f"seed={seed}"])
-    return run_command(run_dir(out, variant, seed), "cpu", [f"seed={seed}", *SCHEDULE, *VARIANTS[variant]])
+    preset, sets = VARIANTS[variant]
+    return run_command(run_dir(out, variant, seed), preset, [f"seed={seed}", *sets])
 
 
 def finished(path: Path) -> bool:
@@ -189,8 +210,7 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
         curves[f"{variant} ({len(runs)} seeds)"] = np.array([r["curve"] for r in runs])
         cells = [_mean_std([r["litter"][str(t)] for r in runs]) for t in STEPS]
         mean = lambda key: np.mean([r[key] for r in runs])
-        overrides = f"(preset {variant})" if variant in FINALS else " ".join(VARIANTS[variant]) or "(cpu preset)"
-        lines.append(f"| {variant} | {overrides} | {len(runs)} | "
+        lines.append(f"| {variant} | {overrides(variant)} | {len(runs)} | "
                      + " | ".join(cells) + f" | {mean('env_steps'):.0f} | {mean('updates'):.0f} | {mean('minutes'):.0f} |")
     for name, group in ppo_runs(list(ppo)).items():
         curves[f"{name} ({len(group['curves'])} seeds)"] = group["curves"]
@@ -236,8 +256,8 @@ def validation_table(out: Path, variants: list[str], seeds: list[int]) -> str:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="study directory (one run directory per variant and seed)")
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=[*VARIANTS, *FINALS],
-                        help="study variants (the cpu preset, the study schedule) or finalist presets (their own schedule)")
+    parser.add_argument("--variants", nargs="+", required=True, choices=list(VARIANTS),
+                        help="variants: a preset and its overrides (VARIANTS)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
     parser.add_argument("--jobs", type=int, default=1, help="runs trained at the same time")
     parser.add_argument("--report", action="store_true", help="only evaluate finished runs and print the table")

@@ -31,6 +31,16 @@ def test_a_finalist_is_its_preset_on_its_own_schedule(tmp_path):
     assert command[command.index("--out") + 1] == str(tmp_path / "cpu_value_s2")
 
 
+def test_every_variant_is_a_valid_config_that_differs_from_its_preset():
+    for name, (preset, sets) in study.VARIANTS.items():
+        config = apply_overrides(get_config(preset), [*sets, "seed=3"])  # raises on an unknown field or value
+        assert config.seed == 3 and (not sets or config != apply_overrides(get_config(preset), ["seed=3"])), name
+    assert study.overrides("value_h100") == "cpu_value preset entropy_divisor=100"
+    assert study.overrides("ego_stagger") == "cpu preset study schedule view=egocentric stagger_starts=true"
+    config = apply_overrides(get_config("cpu_value"), study.VARIANTS["value_gamma99"].sets)
+    assert config.replay.gamma == 0.99 and config.schedule == get_config("cpu_value").schedule
+
+
 def test_validation_table_lines_runs_up_by_env_steps(tmp_path):
     def record(steps, early, end):
         return json.dumps(dict(env_steps=steps, after_50=dict(mean=early), end=dict(mean=end)))
@@ -57,7 +67,7 @@ def test_report_means_over_seeds_with_the_baselines_and_a_plot(tmp_path):
     (tmp_path / "baselines.json").write_text(json.dumps(
         {name: dict(litter={str(t): 1.0 for t in study.STEPS}, curve=curve(10.0)) for name in study.BASELINES}))
     text = study.report(tmp_path, ["cpu_value", "ego_value"], [0, 1])
-    assert "| cpu_value | (preset cpu_value) | 2 | 3.1 ± 0.6 | 6.2 ± 1.2 | 12.5 ± 2.5 |" in text
+    assert "| cpu_value | cpu_value preset | 2 | 3.1 ± 0.6 | 6.2 ± 1.2 | 12.5 ± 2.5 |" in text
     assert "| 720000 | 1000 | 90 |" in text  # mean updates 1000.5 rounds to even
     assert "| (baseline) planner | – | – | 1.0 |" in text and "ego_value" not in text.split("Validation")[0]
     assert (tmp_path / "study.png").stat().st_size > 0 and (tmp_path / "study.md").read_text() == text
