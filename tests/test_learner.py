@@ -160,7 +160,7 @@ def test_two_seeds_under_vmap_equal_each_seed_alone(trained):
 def test_dddqn_with_terminal_collisions():
     """DDDQN (expected Q, no noise), collisions terminal with r = -1, uniform replay, Huber loss."""
     config, fns = small_fns("algorithm=dddqn", "collision_free=false", "priority=uniform", "huber_delta=1.0",
-                            "theta_final=1.0", "off_step=none")
+                            "theta_final=1.0", "off_step=none", "torso=deep")
     ts = fns.init(jax.random.PRNGKey(0))
     for _ in range(2):
         ts, metrics = fns.chunk(ts)
@@ -170,14 +170,17 @@ def test_dddqn_with_terminal_collisions():
     terminated = np.asarray(rows.terminated)
     assert terminated.any() and not np.asarray(rows.collision).any()
     np.testing.assert_array_equal(np.asarray(rows.reward)[terminated], -1.0)
-    assert "spectral" not in ts.variables
+    assert "spectral" in ts.variables  # the deep torso's spectral norm state, updated by the loss
+
+
+RANK = ("scheme=rank", "rank_every=4")
 
 
 def test_rank_scheme_reranks_every_rank_every_updates():
-    config, fns = small_fns("scheme=rank", "rank_every=4", "torso=deep")
+    config, fns = small_fns(*RANK)  # the scan test's config: its loop part is these compiled programs
     ts, _ = fns.chunk(fns.chunk(fns.init(jax.random.PRNGKey(0)))[0])
     assert int(ts.updates) == 33 and fns.train_block._cache_size() == 1 and fns.rerank._cache_size() == 1
-    assert "spectral" in ts.variables  # the deep torso's spectral norm state
+    assert "spectral" not in ts.variables  # the shallow torso
     signal = np.asarray(ts.replay.signal)
     leaves = np.asarray(ts.replay.priority).reshape(-1)
     np.testing.assert_array_equal(leaves == 0, signal == -np.inf)  # exactly the unsampleable slots are 0
@@ -189,7 +192,7 @@ def test_rank_scheme_reranks_every_rank_every_updates():
 
 def test_a_chunk_as_one_lax_scan_equals_the_host_loop():
     """The accelerator form of a chunk (`make_train(scan=True)`), re-ranks included, run on the CPU."""
-    config, loop = small_fns("scheme=rank", "rank_every=4")
+    config, loop = small_fns(*RANK)
     scanned = make_train(config, coverage_env(config.env, SMALL), scan=True)
     ts, _ = loop.chunk(loop.init(jax.random.PRNGKey(0)))  # the first chunk starts before learning: host loop
     copy = lambda tree: jax.tree.map(jnp.copy, tree)
