@@ -300,19 +300,27 @@ BUILTIN = ("lawnmower", "random", "greedy", "planner")
 
 
 def builtin_policy(name: str, params: EnvParams) -> Policy:
-    """One of BUILTIN by name; append "+breaker" to wrap it with the oscillation breaker."""
+    """One of BUILTIN by name; append "+breaker" to wrap it with the oscillation breaker.
+
+    "planner:H" is the planner with horizon H (default 2, `agents.planner.planner_policy`).
+    """
     base, _, suffix = name.partition("+")
     if suffix not in ("", "breaker"):
         raise ValueError(f"unknown policy suffix {suffix!r} in {name!r}; only '+breaker' exists")
+    base, colon, horizon = base.partition(":")
+    if colon and (base != "planner" or not horizon.isdigit() or int(horizon) < 1):
+        raise ValueError(f"{name!r}: only the planner takes an option, its horizon: planner:H with an integer H >= 1")
     from agents.planner import planner_policy
 
     makers = {
         "lawnmower": lambda: lawn_mower(params),
         "random": random_policy,
         "greedy": greedy_policy,
-        "planner": planner_policy,
+        "planner": lambda: planner_policy(int(horizon)) if colon else planner_policy(),
     }
     if base not in makers:
         raise ValueError(f"unknown policy {base!r}; built-in policies are {', '.join(BUILTIN)}")
     policy = makers[base]()
+    if colon:
+        policy = policy._replace(name=f"planner:{horizon}")
     return with_breaker(policy) if suffix == "breaker" else policy

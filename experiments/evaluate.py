@@ -37,13 +37,13 @@ def load_agent(spec: str, params: EnvParams, breaker: bool | None = None) -> Pol
     """A policy from its command-line name.
 
     Args:
-      spec: "lawnmower", "random", "greedy", "planner" (optionally "+breaker"), or the path
+      spec: "lawnmower", "random", "greedy", "planner" or "planner:H" (horizon H; optionally "+breaker"), or the path
         of a trained run directory, loaded with `agents.runs.policy_from_run`.
       params: the env the policy will act in (a checkpoint must match its grid and actions).
       breaker: wrap with the oscillation breaker; None = the paper's protocol
         (on for trained agents, section 5.2; off for the built-in policies).
     """
-    if spec.partition("+")[0] in BUILTIN:
+    if spec.partition("+")[0].partition(":")[0] in BUILTIN:
         policy = builtin_policy(spec, params)
         return with_breaker(policy) if breaker and not spec.endswith("+breaker") else policy
     path = Path(spec)
@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Evaluate agents with the protocol of section 5 (Table 1, Figures 12/14/19/20).",
     )
     who = parser.add_mutually_exclusive_group(required=True)
-    who.add_argument("--agent", help=f"{'|'.join(BUILTIN)} (optionally +breaker) or a trained run directory")
+    who.add_argument("--agent", help=f"{'|'.join(BUILTIN)} (planner:H: horizon H; optionally +breaker) or a trained run directory")
     who.add_argument("--compare", nargs="+", metavar="AGENT", help="several agents, one table and overlaid plot")
     parser.add_argument("--preset", choices=("small", "large"), default="large")
     parser.add_argument("--maps", default="validation",

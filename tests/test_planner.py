@@ -263,10 +263,24 @@ def test_planner_heads_for_the_valley():
         assert int(jit_act(jax.random.PRNGKey(0), state, carry, params)) in towards
 
 
+def test_planner_horizon_by_name(monkeypatch):
+    import agents.planner
+
+    made = []
+    monkeypatch.setattr(agents.planner, "planner_policy", lambda *args: made.append(args) or planner_policy(*args))
+    builtin_policy("planner:3", LARGE)
+    builtin_policy("planner", LARGE)
+    assert made == [(3,), ()]
+
+
 def test_planner_by_name_and_bad_settings():
     params = LARGE
     assert builtin_policy("planner", params).name == "planner"
     assert builtin_policy("planner+breaker", params).name == "planner+breaker"
+    assert builtin_policy("planner:3+breaker", params).name == "planner:3+breaker"
+    for bad in ("planner:0", "planner:x", "planner:", "greedy:3"):
+        with pytest.raises(ValueError, match="only the planner takes an option, its horizon"):
+            builtin_policy(bad, params)
     with pytest.raises(ValueError, match="horizon"):
         planner_policy(horizon=0)
     with pytest.raises(ValueError, match="discount"):
