@@ -77,7 +77,7 @@ PRESETS: dict[str, TrainConfig] = {
     # agent-centred two-scale view (networks.egocentric_view) and the envs' episodes are staggered.
     "cpu_ego": _with(_CPU, network=dict(view="egocentric"), schedule=dict(stagger_starts=True)),
     # cpu_ego plus the value channel: the reward each cell still pays under the litter's depth prior
-    # (networks.value_channel), read from the observation; the study's best (experiments/study_results.md),
+    # (networks.value_channel), read from the observation; the study's best (results/study.md),
     # on the schedule its three seeds were trained with (720k env steps, about 90 minutes with three at once).
     "cpu_value": _with(_CPU, network=dict(view="egocentric_value"),
                        exploration=dict(decay_steps=360_000, off_step=576_000),
