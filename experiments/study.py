@@ -153,13 +153,26 @@ def run_curve(path: Path) -> dict:
     return record
 
 
+def baseline_config(config):
+    """`config` with the env's reward divisors back at their defaults: the planner maximises the reward, so a
+    variant's reward override would change the baseline, not only the learner."""
+    import dataclasses
+
+    from agents.config import EnvConfig
+
+    default = EnvConfig()
+    env = dataclasses.replace(config.env, litter_divisor=default.litter_divisor, entropy_divisor=default.entropy_divisor)
+    return dataclasses.replace(config, env=env)
+
+
 def baselines(config, names=BASELINES) -> dict:
     """{name: agents.evaluation.Results} of the built-in agents `names` on `config`'s validation maps
-    (README protocol: 40 episodes, seed 0, no oscillation breaker)."""
+    (README protocol: 40 episodes, seed 0, no oscillation breaker; the default rewards, `baseline_config`)."""
     from agents.evaluation import evaluate
     from agents.policies import builtin_policy
     from agents.runs import training_maps
 
+    config = baseline_config(config)
     _, validation = training_maps(config)
     params = config.env.eval_params()
     return {name: evaluate(builtin_policy(name, params), params, validation, episodes=40, seed=0) for name in names}

@@ -41,6 +41,15 @@ def test_every_variant_is_a_valid_config_that_differs_from_its_preset():
     assert config.replay.gamma == 0.99 and config.schedule == get_config("cpu_value").schedule
 
 
+def test_baselines_keep_the_default_rewards_whatever_the_variant():
+    """The planner maximises the reward: with a variant's h = 100 it finds more litter early (28.1 against 24.9 after
+    50 steps), which would move the baseline rows. The baselines act under the default rewards."""
+    control = get_config("cpu_value")
+    variant = apply_overrides(control, study.VARIANTS["value_h100"].sets)
+    assert variant.env.entropy_divisor == 100.0
+    assert study.baseline_config(variant) == study.baseline_config(control) == control
+
+
 def test_validation_table_lines_runs_up_by_env_steps(tmp_path):
     def record(steps, early, end):
         return json.dumps(dict(env_steps=steps, after_50=dict(mean=early), end=dict(mean=end)))
