@@ -36,6 +36,7 @@ the plot: one row per network and PPO policy, mean +- std over the runs given.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -156,8 +157,6 @@ def run_curve(path: Path) -> dict:
 def baseline_config(config):
     """`config` with the env's reward divisors back at their defaults: the planner maximises the reward, so a
     variant's reward override would change the baseline, not only the learner."""
-    import dataclasses
-
     from agents.config import EnvConfig
 
     default = EnvConfig()
