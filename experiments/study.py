@@ -80,7 +80,7 @@ def overrides(variant: str) -> str:
     """How a variant differs from its preset, for the table."""
     preset, sets = VARIANTS[variant]
     extra = [s for s in sets if s not in SCHEDULE]
-    return " ".join([f"{preset} preset", *(["study schedule"] if SCHEDULE[0] in sets else []), *extra])
+    return " ".join([f"{preset} preset", *(["study schedule"] if len(extra) < len(sets) else []), *extra])
 
 
 def run_dir(out: Path, variant: str, seed: int) -> Path:
