@@ -72,6 +72,7 @@ VARIANTS: dict[str, Variant] = {
     # cpu_value with one change, on its schedule (720k env steps, so the 3 cpu_value seeds are the control).
     "value_h100": Variant("cpu_value", ("entropy_divisor=100",)),  # less entropy reward (the paper's h = 100)
     "value_gamma99": Variant("cpu_value", ("gamma=0.99",)),  # a longer horizon
+    "value_gamma95": Variant("cpu_value", ("gamma=0.95",)),  # a shorter one (the planner discounts by 0.9)
     "value_gan150": Variant("cpu_value", ("generated_maps=150",)),  # 67 real + 150 GAN training maps (the paper: 220)
 }
 

@@ -111,6 +111,26 @@ def test_lawn_mower_path_legs_shifts_coverage_and_legality():
     np.testing.assert_array_equal(actions[len(plan) :], np.resize(idle, extra))
 
 
+def test_lawn_mower_readings_retrace_the_sweep_or_run_it_along_y():
+    from experiments.lawn_mower_readings import readings
+
+    params = SMALL
+    ours, retrace, along_y = readings(params).values()
+    plan, _ = lawn_mower_plan(*params.grid_shape[:2])
+    state = state_at(random_heights(0), LAWN_MOWER_START, params)
+    xy_ours = np.array([np.asarray(s.position[:2]) for s in rollout(ours, state, params, len(plan))[0]])
+    states, actions, legal = rollout(retrace, state, params, 2 * len(plan) + 3)
+    xy = np.array([np.asarray(s.position[:2]) for s in states])
+    assert np.all(legal[np.arange(len(actions)), actions])
+    np.testing.assert_array_equal(xy[: len(plan) + 1], xy_ours)  # the sweep, then the same cells backwards
+    np.testing.assert_array_equal(xy[len(plan) : 2 * len(plan) + 1], xy_ours[::-1])
+    np.testing.assert_array_equal(xy[2 * len(plan) :], xy_ours[:4])  # and the sweep again
+    start = state_at(random_heights(0), (1, 0), params)
+    states, actions, legal = rollout(along_y, start, params, len(plan))
+    assert np.all(legal[np.arange(len(actions)), actions])
+    np.testing.assert_array_equal(np.array([np.asarray(s.position[:2]) for s in states]), xy_ours[:, ::-1])
+
+
 # ---------------------------------------------------------------------------
 # Random and greedy: never illegal
 # ---------------------------------------------------------------------------

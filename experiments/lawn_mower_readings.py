@@ -1,0 +1,75 @@
+"""Three readings of the paper's lawn mower on Table 1's maps: which one gives the paper's row?
+
+    python -m experiments.lawn_mower_readings
+
+The paper's mower "goes once through the whole map" from (x = 0, y = 1) with
+legs three cells apart (section 5). Ours (`agents.policies.lawn_mower`)
+sweeps once, legs along x, then goes back and forth along its last row. Two
+other readings: after the sweep it retraces its path, over and over; or its
+legs run along y (along the beam fan, so that the 3-cell spacing matches the
+narrow along-track footprint). Each is evaluated with the README protocol on
+the held-out maps of both Table 1 maps (same litter and noise, seed 0) and
+printed as one markdown table beside the paper's numbers.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from agents.policies import MINUS_X, MINUS_Y, PLUS_X, PLUS_Y, Policy, lawn_mower, lawn_mower_plan
+
+INVERSE = {PLUS_X: MINUS_X, MINUS_X: PLUS_X, PLUS_Y: MINUS_Y, MINUS_Y: PLUS_Y}
+SWAP_AXES = {PLUS_X: PLUS_Y, MINUS_X: MINUS_Y, PLUS_Y: PLUS_X}
+PAPER = {"small": (14.5, 62.0), "large": (4.5, 52.7)}  # Table 1: LM after 50 steps, at the end
+
+
+def blind(plan: np.ndarray, after: np.ndarray, start, name: str) -> Policy:
+    """A policy that plays `plan`, then `after` over and over, from `start`, whatever it sees."""
+    plan, after = jnp.asarray(plan, jnp.int32), jnp.asarray(after, jnp.int32)
+    n = plan.shape[0]
+
+    def act(key, obs, state, t, params):
+        action = jnp.where(t < n, plan[jnp.minimum(t, n - 1)], after[jnp.maximum(t - n, 0) % after.shape[0]])
+        return action, t + 1
+
+    return Policy(init=lambda key, state, params: jnp.zeros((), jnp.int32), act=act, start=start, name=name)
+
+
+def readings(params) -> dict[str, Policy]:
+    size_x, size_y, _ = params.grid_shape
+    plan, _ = lawn_mower_plan(size_x, size_y)
+    back = np.array([INVERSE[int(a)] for a in plan[::-1]])
+    swapped, idle = lawn_mower_plan(size_y, size_x)  # the plan on the transposed grid, then its axes swapped
+    along_y, idle_y = (np.array([SWAP_AXES[int(a)] for a in p]) for p in (swapped, idle))
+    return {
+        "ours: one sweep, then back and forth along the last row": lawn_mower(params),
+        "one sweep, then retracing its path, over and over": blind(plan, np.concatenate([back, plan]), "corner",
+                                                                     "retrace"),
+        "legs along y (along the beam fan) from (1, 0), then back and forth": blind(along_y, idle_y, (1, 0), "along_y"),
+    }
+
+
+def main() -> None:
+    from agents.evaluation import evaluate
+    from agents.presets import get_config
+    from agents.runs import training_maps
+    from experiments.study import baseline_config
+
+    rows: dict[str, list[str]] = {}
+    for map_name, preset in (("small", "dddqn_small"), ("large", "rainbow_large")):
+        config = baseline_config(get_config(preset))
+        _, validation = training_maps(config)
+        params = config.env.eval_params()
+        for name, policy in readings(params).items():
+            results = evaluate(policy, params, validation, episodes=40, seed=0)
+            rows.setdefault(name, []).extend(f"{results.row(t)['mean']:.1f}" for t in (50, results.steps))
+    steps = (800, 400)
+    print(f"| lawn mower | small @50 | small @{steps[0]} | large @50 | large @{steps[1]} |\n|---|---|---|---|---|")
+    for name, cells in rows.items():
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    print("| paper | " + " | ".join(f"{v}" for m in ("small", "large") for v in PAPER[m]) + " |")
+
+
+if __name__ == "__main__":
+    main()
