@@ -209,7 +209,8 @@ def test_a_few_training_steps_change_the_weights_and_resume_exactly(tmp_path):
     config = GeneratorTrainConfig(steps=2, **TINY)
     fns = make_gan(config)
     state = fns.init()
-    images = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (16, 32, 32)), jnp.float32)
+    # The images `train` feeds the step (so the runs below reuse its compiled program).
+    images = jnp.asarray(training_images(training_maps(config.n_val)[0], config.crops, config.crop_min, config.seed))
     one, metrics = fns.step(state, images)
     assert all(np.isfinite(float(v)) for v in metrics.values())
     assert int(one.step) == 1
