@@ -21,7 +21,7 @@ from agents.policies import MINUS_X, MINUS_Y, PLUS_X, PLUS_Y, Policy, lawn_mower
 
 INVERSE = {PLUS_X: MINUS_X, MINUS_X: PLUS_X, PLUS_Y: MINUS_Y, MINUS_Y: PLUS_Y}
 SWAP_AXES = {PLUS_X: PLUS_Y, MINUS_X: MINUS_Y, PLUS_Y: PLUS_X}
-PAPER = {"small": (14.5, 62.0), "large": (4.5, 52.7)}  # Table 1: LM after 50 steps, at the end
+MAPS = (("small", "dddqn_small"), ("large", "rainbow_large"))  # Table 1's maps and a preset of each
 
 
 def blind(plan: np.ndarray, after: np.ndarray, start, name: str) -> Policy:
@@ -56,20 +56,22 @@ def main() -> None:
     from agents.runs import training_maps
     from experiments.study import baseline_config
 
+    from experiments.table1 import PAPER
+
     rows: dict[str, list[str]] = {}
-    for map_name, preset in (("small", "dddqn_small"), ("large", "rainbow_large")):
+    header = "| lawn mower |"
+    for map_name, preset in MAPS:
         config = baseline_config(get_config(preset))
         _, validation = training_maps(config)
         params = config.env.eval_params()
+        header += f" {map_name} @50 | {map_name} @{params.max_steps} |"
         for name, policy in readings(params).items():
             results = evaluate(policy, params, validation, episodes=40, seed=0)
             rows.setdefault(name, []).extend(f"{results.row(t)['mean']:.1f}" for t in (50, results.steps))
-    steps = (800, 400)
-    print(f"| lawn mower | small @50 | small @{steps[0]} | large @50 | large @{steps[1]} |\n|---|---|---|---|---|")
+    rows["paper"] = [f"{v}" for map_name, _ in MAPS for v in PAPER[(map_name, "LM")]]
+    print(header + "\n|---|---|---|---|---|")
     for name, cells in rows.items():
         print(f"| {name} | " + " | ".join(cells) + " |")
-    print("| paper | " + " | ".join(f"{v}" for m in ("small", "large") for v in PAPER[m]) + " |")
-
 
 if __name__ == "__main__":
     main()
