@@ -55,13 +55,13 @@ class Policy(NamedTuple):
 
     init(key, state, params) -> carry
     act(key, obs, state, carry, params) -> (action () int32, carry)
-    start: "centre" or "corner" (x = 0, y = 1), where evaluation starts the agent.
+    start: "centre", "corner" (x = 0, y = 1) or an (x, y) pair: where evaluation starts the agent.
     name: a label for tables and plots.
     """
 
     init: InitFn
     act: ActFn
-    start: str = "centre"
+    start: str | tuple[int, int] = "centre"
     name: str = "policy"
 
 
@@ -107,29 +107,37 @@ def lawn_mower_plan(size_x: int, size_y: int, spacing: int = LAWN_MOWER_SPACING)
     return np.asarray(plan, np.int32), np.asarray([back, last_leg], np.int32)
 
 
-@functools.lru_cache(maxsize=16)
-def lawn_mower(params: EnvParams) -> Policy:
-    """The paper's lawn mower (section 5) for the grid of `params`.
+def blind_policy(plan: np.ndarray, after: np.ndarray, start: str | tuple[int, int], name: str) -> Policy:
+    """A policy that plays the actions `plan`, then `after` over and over, whatever it observes.
 
-    It must start at (x = 0, y = 1) (`start="corner"`) with the identity
-    attitude, and it follows `lawn_mower_plan` blindly: its carry is the
-    number of steps taken, () int32. It only uses the straight translations
-    and only moves inside the grid at its altitude, so with every height below
-    the altitude (the maps' `height_range`) it never requests an illegal action.
-    Cached per `params`, so repeated evaluations reuse the compiled rollout.
+    Its carry is the number of steps taken, () int32.
     """
-    size_x, size_y, _ = params.grid_shape
-    plan, idle = (jnp.asarray(a) for a in lawn_mower_plan(size_x, size_y))
+    plan, after = jnp.asarray(plan, jnp.int32), jnp.asarray(after, jnp.int32)
+    n = plan.shape[0]
 
     def init(key: chex.PRNGKey, state: EnvState, params: EnvParams) -> chex.Array:
         return jnp.zeros((), jnp.int32)
 
     def act(key, obs, state, t, params):
-        n = plan.shape[0]
-        action = jnp.where(t < n, plan[jnp.minimum(t, n - 1)], idle[jnp.maximum(t - n, 0) % 2])
-        return action.astype(jnp.int32), t + 1
+        action = jnp.where(t < n, plan[jnp.minimum(t, n - 1)], after[jnp.maximum(t - n, 0) % after.shape[0]])
+        return action, t + 1
 
-    return Policy(init=init, act=act, start="corner", name="lawnmower")
+    return Policy(init=init, act=act, start=start, name=name)
+
+
+@functools.lru_cache(maxsize=16)
+def lawn_mower(params: EnvParams) -> Policy:
+    """The paper's lawn mower (section 5) for the grid of `params`.
+
+    It must start at (x = 0, y = 1) (`start="corner"`) with the identity
+    attitude, and it follows `lawn_mower_plan` blindly (`blind_policy`). It
+    only uses the straight translations and only moves inside the grid at its
+    altitude, so with every height below the altitude (the maps'
+    `height_range`) it never requests an illegal action. Cached per `params`,
+    so repeated evaluations reuse the compiled rollout.
+    """
+    size_x, size_y, _ = params.grid_shape
+    return blind_policy(*lawn_mower_plan(size_x, size_y), start="corner", name="lawnmower")
 
 
 # ---------------------------------------------------------------------------

@@ -14,26 +14,13 @@ printed as one markdown table beside the paper's numbers.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
-from agents.policies import MINUS_X, MINUS_Y, PLUS_X, PLUS_Y, Policy, lawn_mower, lawn_mower_plan
+from agents.policies import MINUS_X, MINUS_Y, PLUS_X, PLUS_Y, Policy, blind_policy, lawn_mower, lawn_mower_plan
 
 INVERSE = {PLUS_X: MINUS_X, MINUS_X: PLUS_X, PLUS_Y: MINUS_Y, MINUS_Y: PLUS_Y}
 SWAP_AXES = {PLUS_X: PLUS_Y, MINUS_X: MINUS_Y, PLUS_Y: PLUS_X}
 MAPS = (("small", "dddqn_small"), ("large", "rainbow_large"))  # Table 1's maps and a preset of each
-
-
-def blind(plan: np.ndarray, after: np.ndarray, start, name: str) -> Policy:
-    """A policy that plays `plan`, then `after` over and over, from `start`, whatever it sees."""
-    plan, after = jnp.asarray(plan, jnp.int32), jnp.asarray(after, jnp.int32)
-    n = plan.shape[0]
-
-    def act(key, obs, state, t, params):
-        action = jnp.where(t < n, plan[jnp.minimum(t, n - 1)], after[jnp.maximum(t - n, 0) % after.shape[0]])
-        return action, t + 1
-
-    return Policy(init=lambda key, state, params: jnp.zeros((), jnp.int32), act=act, start=start, name=name)
 
 
 def readings(params) -> dict[str, Policy]:
@@ -44,9 +31,10 @@ def readings(params) -> dict[str, Policy]:
     along_y, idle_y = (np.array([SWAP_AXES[int(a)] for a in p]) for p in (swapped, idle))
     return {
         "ours: one sweep, then back and forth along the last row": lawn_mower(params),
-        "one sweep, then retracing its path, over and over": blind(plan, np.concatenate([back, plan]), "corner",
-                                                                     "retrace"),
-        "legs along y (along the beam fan) from (1, 0), then back and forth": blind(along_y, idle_y, (1, 0), "along_y"),
+        "one sweep, then retracing its path, over and over": blind_policy(
+            plan, np.concatenate([back, plan]), "corner", "retrace"),
+        "legs along y (along the beam fan) from (1, 0), then back and forth": blind_policy(
+            along_y, idle_y, (1, 0), "along_y"),
     }
 
 
