@@ -62,6 +62,20 @@ def entropy_left(path: Path, layouts: np.ndarray) -> np.ndarray:
     return coverage_entropy_left(lambda obs: q(variables, obs[None])[0], layouts, steps, EPISODES)
 
 
+def neighbour_entropy(obs):
+    """(4,) Q-values of a non-learned reference: the entropy left in the cell each move leads to (-1 off the grid)."""
+    import jax.numpy as jnp
+
+    from mapping_jax import gridworld as gw
+
+    height, width, _ = obs.shape
+    at = jnp.argmax(obs[..., 2].reshape(-1))
+    target = jnp.stack([at // width, at % width])[None] + jnp.asarray(gw.MOVES)
+    inside = (target >= 0).all(axis=1) & (target[:, 0] < height) & (target[:, 1] < width)
+    rows, columns = jnp.clip(target[:, 0], 0, height - 1), jnp.clip(target[:, 1], 0, width - 1)
+    return jnp.where(inside, obs[rows, columns, 1], -1.0)
+
+
 def report(out: Path, seeds: list[int]) -> str:
     """Markdown table (entropy left in % of free cells per layout, mean +- std over seeds) and the figure."""
     from mapping_jax import gridworld as gw
@@ -78,6 +92,11 @@ def report(out: Path, seeds: list[int]) -> str:
         cells = [f"{m:.1f} ± {s:.1f}" for m, s in zip(percent.mean(axis=0), percent.std(axis=0))]
         lines.append(f"| {variant} | {len(runs)} | " + " | ".join(cells) + " |")
         maps[variant] = np.mean([r.mean(axis=1) for r in runs], axis=0)  # (L, H, W)
+    from agents.evaluation import coverage_entropy_left
+
+    reference = coverage_entropy_left(neighbour_entropy, layouts, gw.GridParams().max_steps, EPISODES)
+    percent = 100.0 * reference.sum(axis=(2, 3)).mean(axis=1) / free
+    lines.append("| (reference) neighbour-entropy greedy | – | " + " | ".join(f"{p:.1f}" for p in percent) + " |")
     text = ("Entropy left after the greedy policy's episode, % of the layout's free cells "
             f"({EPISODES} starts per layout, mean ± std over seeds):\n\n" + "\n".join(lines) + "\n")
     out.mkdir(parents=True, exist_ok=True)

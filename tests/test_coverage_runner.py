@@ -45,7 +45,18 @@ def test_runner_commands_report_and_figure(tmp_path):
     text = coverage.main(["--out", str(tmp_path), "--seeds", "0", "1", "--report"])
     header, _, *rows = [line for line in text.splitlines() if line.startswith("|")]
     assert header.split("|")[3:-1] == [f" {name} " for name in gw.LAYOUTS]
-    assert [row.split("|")[1:3] for row in rows] == [[" collision_free ", " 1 "], [" terminal ", " 1 "]]
-    percent = [float(cell.split("±")[0]) for row in rows for cell in row.split("|")[3:-1]]
+    *learned, reference = rows
+    assert [row.split("|")[1:3] for row in learned] == [[" collision_free ", " 1 "], [" terminal ", " 1 "]]
+    percent = [float(cell.split("±")[0]) for row in learned for cell in row.split("|")[3:-1]]
     assert all(0.0 <= p < 100.0 for p in percent)  # every start cell is visited
+    assert reference.split("|")[1] == " (reference) neighbour-entropy greedy "
+    assert all(float(cell) < 65.0 for cell in reference.split("|")[3:-1])  # it covers (3-60 % left, measured)
     assert (tmp_path / "coverage.md").read_text() == text and (tmp_path / "coverage.png").stat().st_size > 5000
+
+
+def test_neighbour_entropy_reference_reads_the_four_neighbours():
+    obs = np.zeros((3, 4, 3), np.float32)
+    obs[..., 1] = np.arange(12).reshape(3, 4) / 12.0  # entropy left
+    obs[0, 1, 2] = 1.0  # the agent at row 0, column 1
+    q = np.asarray(coverage.neighbour_entropy(jnp.asarray(obs)))
+    np.testing.assert_allclose(q, [-1.0, 5 / 12, 0.0, 2 / 12])  # up (off the grid), down, left, right
