@@ -24,6 +24,7 @@ MAPS = (("small", "dddqn_small"), ("large", "rainbow_large"))  # Table 1's maps 
 
 
 def readings(params) -> dict[str, Policy]:
+    """{description: Policy} of the three readings on the grid of `params` (ours first)."""
     size_x, size_y, _ = params.grid_shape
     plan, _ = lawn_mower_plan(size_x, size_y)
     back = np.array([INVERSE[int(a)] for a in plan[::-1]])
@@ -43,7 +44,6 @@ def main() -> None:
     from agents.presets import get_config
     from agents.runs import training_maps
     from experiments.study import baseline_config
-
     from experiments.table1 import PAPER
 
     rows: dict[str, list[str]] = {}
@@ -60,6 +60,7 @@ def main() -> None:
     print(header + "\n|---|---|---|---|---|")
     for name, cells in rows.items():
         print(f"| {name} | " + " | ".join(cells) + " |")
+
 
 if __name__ == "__main__":
     main()
