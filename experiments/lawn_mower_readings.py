@@ -43,13 +43,12 @@ def main() -> None:
     from agents.evaluation import evaluate
     from agents.presets import get_config
     from agents.runs import training_maps
-    from experiments.study import baseline_config
     from experiments.table1 import PAPER
 
     rows: dict[str, list[str]] = {}
     header = "| lawn mower |"
     for map_name, preset in MAPS:
-        config = baseline_config(get_config(preset))
+        config = get_config(preset)  # a blind mower: the rewards do not change what it does
         _, validation = training_maps(config)
         params = config.env.eval_params()
         header += f" {map_name} @50 | {map_name} @{params.max_steps} |"
