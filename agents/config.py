@@ -158,8 +158,9 @@ class NetworkConfig(_Part):
     algorithm: Literal["rainbow", "dddqn"] = "rainbow"
     torso: Literal["deep", "shallow"] = "deep"
     # the observation as it is | agent-centred (networks.egocentric_view) | agent-centred plus the
-    # reward each cell still pays under the litter's depth prior (networks.value_channel)
-    view: Literal["global", "egocentric", "egocentric_value"] = "global"
+    # reward each cell still pays under the litter's depth prior (networks.value_channel) | the coverage
+    # gridworld's agent-centred view (networks.grid_egocentric_view)
+    view: Literal["global", "egocentric", "egocentric_value", "egocentric_grid"] = "global"
     dueling: bool = True
     num_atoms: int = 51
     v_min: float = -10.0
@@ -345,8 +346,11 @@ class TrainConfig:
              f"buffer_size={replay.buffer_size} must hold at least num_envs * (n_step + 2) = "
              f"{schedule.num_envs * (replay.n_step + 2)} transitions"),
             (not (replay.priority == "loss" and not self.network.rainbow), "priority='loss' needs algorithm='rainbow'"),
-            (not (self.network.view == "egocentric_value" and env.kind != "mapping"),
-             f"view='egocentric_value' needs the mapping env, got kind={env.kind!r}"),
+            (not (self.network.view in ("egocentric", "egocentric_value") and env.kind != "mapping"),
+             f"view={self.network.view!r} needs the mapping env, got kind={env.kind!r} (the gridworld's "
+             "agent-centred view is 'egocentric_grid')"),
+            (not (self.network.view == "egocentric_grid" and env.kind != "coverage"),
+             f"view='egocentric_grid' needs the coverage env, got kind={env.kind!r}"),
             (schedule.devices < 1 or replay.batch_size % schedule.devices == 0,
              f"batch_size={replay.batch_size} must be a multiple of devices={schedule.devices}"),
             (schedule.learning_starts >= replay.batch_size,

@@ -229,7 +229,31 @@ def egocentric_view(obs: Array, extra: Array | None = None) -> Array:
     return jax.vmap(one)(obs, extra.astype(obs.dtype))
 
 
-VIEWS = ("global", "egocentric", "egocentric_value")
+def grid_egocentric_view(obs: Array) -> Array:
+    """(B, H, W, 3) coverage-gridworld observations -> (B, 2H-1, 2W-1, 3) agent-centred views.
+
+    The obstacle and entropy channels and an on-the-grid channel, re-centred on
+    the agent's cell (the argmax of the agent channel) so that the agent sits at
+    [H-1, W-1] and the whole grid is in view from any cell. Off the grid is a
+    wall: obstacle 1, entropy 0, on-the-grid 0. The agent channel is dropped
+    (it would be constant). As for the mapping env's `egocentric_view`, a
+    convolution then reads "the free cell left of me still has entropy" at the
+    same place wherever the agent is; on the global 12 x 12 image the strided
+    torsos blur the one-pixel agent away.
+    """
+    height, width = obs.shape[1], obs.shape[2]
+    fill = jnp.asarray((1.0, 0.0, 0.0), obs.dtype)
+
+    def one(o: Array) -> Array:
+        flat = jnp.argmax(o[..., 2].reshape(-1))
+        maps = jnp.stack([o[..., 0], o[..., 1], jnp.ones((height, width), o.dtype)], axis=-1)
+        canvas = jnp.pad(maps - fill, ((height - 1, height - 1), (width - 1, width - 1), (0, 0))) + fill
+        return jax.lax.dynamic_slice(canvas, (flat // width, flat % width, 0), (2 * height - 1, 2 * width - 1, 3))
+
+    return jax.vmap(one)(obs)
+
+
+VIEWS = ("global", "egocentric", "egocentric_value", "egocentric_grid")
 
 
 # ---------------------------------------------------------------------------
@@ -340,6 +364,7 @@ class QNetwork(nn.Module):
     torso: str = "deep"  # "deep" | "shallow"
     view: str = "global"  # "global" (the observation as it is) | "egocentric" (`egocentric_view`)
     #                       | "egocentric_value" (`egocentric_view` with the `value_channel`)
+    #                       | "egocentric_grid" (`grid_egocentric_view`, the coverage gridworld)
     dueling: bool = True
     distributional: bool = True
     noisy: bool = True
@@ -365,6 +390,8 @@ class QNetwork(nn.Module):
             if self.env_params is None:
                 raise ValueError("view='egocentric_value' needs the env's parameters (QNetwork.env_params)")
             obs = egocentric_view(obs, value_channel(obs, self.env_params))
+        elif self.view == "egocentric_grid":
+            obs = grid_egocentric_view(obs)
         if self.torso == "deep":
             features = DeepTorso()(obs, update_spectral)
         elif self.torso == "shallow":

@@ -98,10 +98,11 @@ PRESETS: dict[str, TrainConfig] = {
                                 iterations_per_chunk=50, eval_every_env_steps=None, eval_episodes=2,
                                 checkpoint_every_chunks=1),
     ),
-    # Section 4, Figures 7-8: coverage of a 2D obstacle grid, collision-free, shallow torso.
+    # Section 4, Figures 7-8: coverage of a 2D obstacle grid, collision-free, shallow torso on the agent-centred
+    # view (networks.grid_egocentric_view; on the global 12 x 12 image the learner did not learn these layouts).
     "coverage": TrainConfig(
         env=EnvConfig(kind="coverage", layout="random", collision_free=True, max_steps=100),
-        network=NetworkConfig(algorithm="rainbow", torso="shallow", v_min=-2.0, v_max=20.0),
+        network=NetworkConfig(algorithm="rainbow", torso="shallow", view="egocentric_grid", v_min=-2.0, v_max=20.0),
         optimiser=OptimiserConfig(lr=1e-3, target_update_period=200),
         replay=ReplayConfig(buffer_size=50_000, batch_size=64, n_step=3, gamma=0.95),
         exploration=ExplorationConfig(decay_steps=100_000, theta_final=0.02, off_step=150_000),

@@ -74,6 +74,7 @@ VARIANTS: dict[str, Variant] = {
     "value_gamma99": Variant("cpu_value", ("gamma=0.99",)),  # a longer horizon
     "value_gamma95": Variant("cpu_value", ("gamma=0.95",)),  # a shorter one (the planner discounts by 0.9)
     "value_gan150": Variant("cpu_value", ("generated_maps=150",)),  # 67 real + 150 GAN training maps (the paper: 220)
+    "value_centre": Variant("cpu_value", ("train_start=centre",)),  # every training episode starts where evaluation does
 }
 
 

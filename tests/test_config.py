@@ -107,9 +107,12 @@ def test_every_field_is_type_checked_when_given_programmatically(part, field, va
         part(**{field: value})
 
 
-def test_the_value_view_needs_the_mapping_env():
-    with pytest.raises(ValueError, match="view='egocentric_value' needs the mapping env, got kind='coverage'"):
-        get_config("coverage", network=dict(view="egocentric_value"))
+def test_each_agent_centred_view_needs_its_env():
+    for view in ("egocentric", "egocentric_value"):
+        with pytest.raises(ValueError, match=f"view='{view}' needs the mapping env, got kind='coverage'"):
+            get_config("coverage", network=dict(view=view))
+    with pytest.raises(ValueError, match="view='egocentric_grid' needs the coverage env, got kind='mapping'"):
+        get_config("cpu", network=dict(view="egocentric_grid"))
     assert get_config("cpu_value").env.network_env_params() == get_config("cpu_value").env.params()
     assert get_config("coverage").env.network_env_params() is None
 

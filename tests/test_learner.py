@@ -207,29 +207,30 @@ def test_a_chunk_as_one_lax_scan_equals_the_host_loop():
 
 
 def test_staggered_starts_truncate_the_first_episodes_at_different_times(trained):
-    config, fns = small_fns("stagger_starts=true", "num_envs=8", "env_steps_per_update=8")
+    """Only `init` differs from the base config (its act program is the `trained` one's)."""
+    config, fns = small_fns("stagger_starts=true")
     ts = fns.init(jax.random.PRNGKey(3))
     elapsed = np.asarray(ts.env_state.step)
-    assert elapsed.min() >= 0 and elapsed.max() < 30 and len(set(elapsed.tolist())) > 3
+    assert elapsed.min() >= 0 and elapsed.max() < 30 and len(set(elapsed.tolist())) == 4
     assert not np.asarray(trained[1].init(jax.random.PRNGKey(3)).env_state.step).any()  # off: all start fresh
     for _ in range(30):
         ts, _ = fns.act_block(ts)
     rows = ts.replay.rows
     truncated = np.asarray(rows.truncated[:30])
-    for env in range(8):  # the first episode is cut after 30 - elapsed steps, as a timeout (not terminal)
+    for env in range(4):  # the first episode is cut after 30 - elapsed steps, as a timeout (not terminal)
         assert np.argmax(truncated[:, env]) == 30 - elapsed[env] - 1
     assert not np.asarray(rows.terminated).any()  # collision-free: nothing ends an episode but the clock
 
 
-def test_gridworld_coverage_is_learned_within_seconds():
-    """Greedy Q (legal actions only) after 8k env steps (4 envs, 2k updates) covers the small layout better than random
-    moves (seeds 0 and 1: 6.0 and 5.0 entropy units above random)."""
-    config, fns = small_fns("iterations_per_chunk=50", "learning_starts=256",
-                            "buffer_size=8000", "total_env_steps=8000", "decay_steps=3000", "off_step=5000",
-                            "target_update_period=100", "batch_size=32")
+def test_gridworld_coverage_is_learned_within_seconds(trained):
+    """Greedy Q (legal actions only) after 40 chunks of the base config (3.2k env steps, 793 updates, the
+    `trained` programs: nothing new to compile) covers the small layout better than random moves
+    (seeds 0, 1, 2: 5.7, 5.4 and 5.5 entropy units above random)."""
+    _, fns = trained
     ts = fns.init(jax.random.PRNGKey(0))
-    for _ in range(config.schedule.num_chunks):
-        ts, metrics = fns.chunk(ts)
+    for _ in range(40):
+        ts, _ = fns.chunk(ts)
+    assert int(ts.updates) == 40 * 20 - 7
     env = fns.env
     greedy = lambda key, obs, legal: greedy_legal(fns.greedy_q(ts.variables, obs[None])[0], legal)
     random = lambda key, obs, legal: jax.random.choice(key, 4, p=legal / legal.sum())

@@ -263,6 +263,29 @@ def test_egocentric_view_is_translation_equivariant():
     assert not np.array_equal(views[0, ..., 4:], views[1, ..., 4:])  # the map border is elsewhere
 
 
+def test_grid_egocentric_view_matches_numpy_and_puts_the_agent_at_the_centre():
+    """A literal reading (loop over view cells) on random gridworld states; off the grid is a wall."""
+    from agents.networks import grid_egocentric_view
+    from mapping_jax import gridworld as gw
+
+    params = gw.GridParams()
+    bank = jnp.asarray(gw.random_layouts(jax.random.key(1), 3, shape=(5, 7)))
+    obs, _ = jax.vmap(lambda k: gw.reset(k, params, bank))(jax.random.split(jax.random.key(2), 4))
+    obs = obs.at[..., 1].multiply(jax.random.uniform(jax.random.key(3), obs.shape[:3]))  # entropy varies by cell
+    views = np.asarray(jax.jit(grid_egocentric_view)(obs))
+    assert views.shape == (4, 9, 13, 3)
+    for b in range(4):
+        o = np.asarray(obs[b])
+        (x, y), = np.argwhere(o[..., 2] == 1.0)
+        for i in range(9):
+            for j in range(13):
+                gx, gy = x + i - 4, y + j - 6
+                inside = 0 <= gx < 5 and 0 <= gy < 7
+                expected = (o[gx, gy, 0], o[gx, gy, 1], 1.0) if inside else (1.0, 0.0, 0.0)
+                np.testing.assert_allclose(views[b, i, j], expected, atol=1e-6)
+        assert views[b, 4, 6, 0] == 0.0 and views[b, 4, 6, 2] == 1.0  # the agent's own cell: free, on the grid
+
+
 def test_value_channel_closed_form():
     """Two depth layers, beliefs on both sides of the L and D thresholds: the channel is the planner's
     remaining value q / l + [not in D] / h (q the posterior of the depth prior and the belief), scaled."""
