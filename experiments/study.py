@@ -75,6 +75,7 @@ VARIANTS: dict[str, Variant] = {
     "value_gamma95": Variant("cpu_value", ("gamma=0.95",)),  # a shorter one (the planner discounts by 0.9)
     "value_gan150": Variant("cpu_value", ("generated_maps=150",)),  # 67 real + 150 GAN training maps (the paper: 220)
     "value_centre": Variant("cpu_value", ("train_start=centre",)),  # every training episode starts where evaluation does
+    "value_lr_decay": Variant("cpu_value", ("lr_final=2.5e-5",)),  # lr cosine-decayed to a tenth over the run
 }
 
 
