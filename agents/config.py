@@ -151,6 +151,10 @@ class EnvConfig(_Part):
         return dataclasses.replace(self.params(), collision_mode="forbid", start="centre")
 
 
+# The env each agent-centred view reads (the global view reads any).
+VIEW_ENV = {"egocentric": "mapping", "egocentric_value": "mapping", "egocentric_grid": "coverage"}
+
+
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig(_Part):
     """agents.networks.QNetwork. "rainbow": C51 head + noisy layers; "dddqn": expected Q, epsilon-greedy."""
@@ -346,11 +350,8 @@ class TrainConfig:
              f"buffer_size={replay.buffer_size} must hold at least num_envs * (n_step + 2) = "
              f"{schedule.num_envs * (replay.n_step + 2)} transitions"),
             (not (replay.priority == "loss" and not self.network.rainbow), "priority='loss' needs algorithm='rainbow'"),
-            (not (self.network.view in ("egocentric", "egocentric_value") and env.kind != "mapping"),
-             f"view={self.network.view!r} needs the mapping env, got kind={env.kind!r} (the gridworld's "
-             "agent-centred view is 'egocentric_grid')"),
-            (not (self.network.view == "egocentric_grid" and env.kind != "coverage"),
-             f"view='egocentric_grid' needs the coverage env, got kind={env.kind!r}"),
+            (VIEW_ENV.get(self.network.view, env.kind) == env.kind,
+             f"view={self.network.view!r} needs the {VIEW_ENV.get(self.network.view)} env, got kind={env.kind!r}"),
             (schedule.devices < 1 or replay.batch_size % schedule.devices == 0,
              f"batch_size={replay.batch_size} must be a multiple of devices={schedule.devices}"),
             (schedule.learning_starts >= replay.batch_size,
