@@ -36,6 +36,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from mapping_jax import gridworld
 from mapping_jax.litter import litter_prior, remaining_reward
 
 Array = jax.Array
@@ -233,7 +234,7 @@ def grid_egocentric_view(obs: Array) -> Array:
     """(B, H, W, 3) coverage-gridworld observations -> (B, 2H-1, 2W-1, 3) agent-centred views.
 
     The obstacle and entropy channels and an on-the-grid channel, re-centred on
-    the agent's cell (the argmax of the agent channel) so that the agent sits at
+    the agent's cell (`mapping_jax.gridworld.agent_cell`) so that the agent sits at
     [H-1, W-1] and the whole grid is in view from any cell. Off the grid is a
     wall: obstacle 1, entropy 0, on-the-grid 0. The agent channel is dropped
     (it would be constant). As for the mapping env's `egocentric_view`, a
@@ -245,10 +246,10 @@ def grid_egocentric_view(obs: Array) -> Array:
     fill = jnp.asarray((1.0, 0.0, 0.0), obs.dtype)
 
     def one(o: Array) -> Array:
-        flat = jnp.argmax(o[..., 2].reshape(-1))
+        x, y = gridworld.agent_cell(o)
         maps = jnp.stack([o[..., 0], o[..., 1], jnp.ones((height, width), o.dtype)], axis=-1)
         canvas = jnp.pad(maps - fill, ((height - 1, height - 1), (width - 1, width - 1), (0, 0))) + fill
-        return jax.lax.dynamic_slice(canvas, (flat // width, flat % width, 0), (2 * height - 1, 2 * width - 1, 3))
+        return jax.lax.dynamic_slice(canvas, (x, y, 0), (2 * height - 1, 2 * width - 1, 3))
 
     return jax.vmap(one)(obs)
 

@@ -69,8 +69,7 @@ def neighbour_entropy(obs):
     from mapping_jax import gridworld as gw
 
     height, width, _ = obs.shape
-    at = jnp.argmax(obs[..., 2].reshape(-1))
-    target = jnp.stack([at // width, at % width])[None] + jnp.asarray(gw.MOVES)
+    target = gw.agent_cell(obs)[None] + jnp.asarray(gw.MOVES)
     inside = (target >= 0).all(axis=1) & (target[:, 0] < height) & (target[:, 1] < width)
     rows, columns = jnp.clip(target[:, 0], 0, height - 1), jnp.clip(target[:, 1], 0, width - 1)
     return jnp.where(inside, obs[rows, columns, 1], -1.0)

@@ -26,7 +26,7 @@ def first_moves(q_fn: Callable[[jax.Array], jax.Array], params, heights: jax.Arr
                 discount: float = 0.9) -> dict[str, np.ndarray]:
     """Per map of `heights` (N, X, Y): the greedy move of `q_fn` (obs -> (A,) Q) and the planner's at the centre
     start, and the gaps of the Q-values over the legal moves (best - second, best - worst)."""
-    from agents.planner import _planner_init, planner_scores
+    from agents.planner import planner_policy, planner_scores
     from mapping_jax.env import init_state, legal_action_mask, start_position
     from mapping_jax.litter import place_litter
     from mapping_jax.observation import observe
@@ -37,10 +37,10 @@ def first_moves(q_fn: Callable[[jax.Array], jax.Array], params, heights: jax.Arr
                            i, jnp.int32(0))
         legal = legal_action_mask(state, params)
         q = jnp.where(legal, q_fn(observe(state, params)), -jnp.inf)
-        scores = planner_scores(state, _planner_init(key, state, params), params, horizon, discount)
-        ranked = jnp.sort(jnp.where(legal, q, jnp.inf))  # legal values ascending, illegal (inf) last
-        worst, best = ranked[0], jnp.max(q)
-        second = jnp.max(jnp.where(q < best, q, -jnp.inf))
+        scores = planner_scores(state, planner_policy(horizon, discount).init(key, state, params), params, horizon,
+                                discount)
+        ascending = jnp.sort(q)  # illegal moves (-inf) first
+        best, second, worst = ascending[-1], ascending[-2], jnp.min(jnp.where(legal, q, jnp.inf))
         return jnp.argmax(q), jnp.argmax(scores), best - second, best - worst
 
     learner, planner, gap, spread = jax.jit(lambda: jax.lax.map(one, jnp.arange(heights.shape[0])))()

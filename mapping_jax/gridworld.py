@@ -140,6 +140,12 @@ def observe(state: GridState, params: GridParams) -> chex.Array:
     return jnp.stack([state.obstacles.astype(jnp.float32), entropy(state, params), agent.astype(jnp.float32)], -1)
 
 
+def agent_cell(obs: chex.Array) -> chex.Array:
+    """(2,) int32 (row, column) of the agent, read from the agent channel of one `observe` output."""
+    flat = jnp.argmax(obs[..., 2].reshape(-1))
+    return jnp.stack([flat // obs.shape[1], flat % obs.shape[1]]).astype(jnp.int32)
+
+
 def legal_action_mask(state: GridState, params: GridParams) -> chex.Array:
     """(4,) bool: moves that stay on the grid and off the obstacles."""
     del params
