@@ -18,7 +18,7 @@ a bool rejects "yes", floats must be finite unless marked) and `TrainConfig`
 the rules that span parts; construction raises one `ValueError` listing every
 problem. `None` means "off" / "the default of the env" wherever a field can
 be switched off. `TrainConfig.from_dict` also reads the flat config.json of
-runs saved before the parts existed (`LEGACY_FIELDS`).
+runs saved before the parts existed (`agents.legacy`).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ import types
 import typing
 from typing import Any, Literal, Optional
 
+from agents.legacy import RENAMED, from_legacy
 from mapping_jax.types import EnvParams
 
 INF_OK = {"allow_inf": True}  # field metadata: math.inf is a meaningful value (e.g. entropy_divisor)
@@ -165,6 +166,7 @@ class NetworkConfig(_Part):
     # reward each cell still pays under the litter's depth prior (networks.value_channel) | the coverage
     # gridworld's agent-centred view (networks.grid_egocentric_view)
     view: Literal["global", "egocentric", "egocentric_value", "egocentric_grid"] = "global"
+    local_radius: Optional[int] = None  # None = off; r: the (2r+1)^2 cells around the agent, raw, into the dense layer
     dueling: bool = True
     num_atoms: int = 51
     v_min: float = -10.0
@@ -181,6 +183,9 @@ class NetworkConfig(_Part):
             (self.num_atoms >= 2, f"num_atoms must be >= 2, got {self.num_atoms}"),
             (self.v_max > self.v_min, f"v_max must exceed v_min, got [{self.v_min}, {self.v_max}]"),
             (self.sigma0 >= 0, f"sigma0 must be >= 0, got {self.sigma0}"),
+            (self.local_radius is None or (self.local_radius >= 1 and VIEW_ENV.get(self.view) == "mapping"),
+             f"local_radius must be >= 1 (None = off) on an egocentric mapping view, got {self.local_radius} "
+             f"with view={self.view!r}"),
         ]
 
 
@@ -382,13 +387,13 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
-        """A config from `to_dict` output, or from the flat dict of an older run (`LEGACY_FIELDS`).
+        """A config from `to_dict` output, or from the flat dict of an older run (`agents.legacy`).
 
         Every problem (unknown fields, wrong types, broken rules) in one ValueError.
         """
         data = dict(data)
         if not any(isinstance(data.get(part), dict) for part in PARTS):
-            data = from_legacy(data)
+            data = from_legacy(data, PARTS)
         unknown = sorted(set(data) - {"name", "seed", *PARTS})
         problems = [f"unknown TrainConfig field(s): {', '.join(unknown)}"] if unknown else []
         parts = {}
@@ -410,55 +415,3 @@ class TrainConfig:
     @classmethod
     def from_json(cls, text: str) -> "TrainConfig":
         return cls.from_dict(json.loads(text))
-
-
-# ---------------------------------------------------------------------------
-# Configs saved before the parts existed (one flat dataclass, 0 meaning "off")
-# ---------------------------------------------------------------------------
-
-# old flat name -> (part, new name)
-LEGACY_FIELDS: dict[str, tuple[str, str]] = {
-    "env_preset": ("env", "preset"), "reward_l": ("env", "litter_divisor"), "reward_h": ("env", "entropy_divisor"),
-    "max_steps": ("env", "max_steps"), "collision_free": ("env", "collision_free"),
-    "train_start": ("env", "train_start"), "belief_dtype": ("env", "belief_dtype"),
-    "belief_clip": ("env", "belief_clip"), "generated_maps": ("env", "generated_maps"),
-    "algorithm": ("network", "algorithm"), "torso": ("network", "torso"), "dueling": ("network", "dueling"),
-    "view": ("network", "view"), "stagger_starts": ("schedule", "stagger_starts"),
-    "num_atoms": ("network", "num_atoms"), "v_min": ("network", "v_min"), "v_max": ("network", "v_max"),
-    "sigma0": ("network", "sigma0"),
-    "lr": ("optimiser", "lr"), "adam_eps": ("optimiser", "adam_eps"), "max_grad_norm": ("optimiser", "max_grad_norm"),
-    "huber_delta": ("optimiser", "huber_delta"), "target_update_period": ("optimiser", "target_update_period"),
-    "gamma": ("replay", "gamma"), "n_step": ("replay", "n_step"), "batch_size": ("replay", "batch_size"),
-    "buffer_size": ("replay", "buffer_size"), "priority": ("replay", "priority"),
-    "priority_alpha": ("replay", "alpha"), "priority_beta0": ("replay", "beta0"), "priority_eps": ("replay", "eps"),
-    "per_scheme": ("replay", "scheme"), "rank_every": ("replay", "rank_every"), "q_floor": ("replay", "q_floor"),
-    "num_envs": ("schedule", "num_envs"), "total_env_steps": ("schedule", "total_env_steps"),
-    "learning_starts": ("schedule", "learning_starts"), "env_steps_per_update": ("schedule", "env_steps_per_update"),
-    "iterations_per_chunk": ("schedule", "iterations_per_chunk"),
-    "eval_every_env_steps": ("schedule", "eval_every_env_steps"), "eval_episodes": ("schedule", "eval_episodes"),
-    "checkpoint_every_chunks": ("schedule", "checkpoint_every_chunks"), "keep_checkpoints": ("schedule", "keep_checkpoints"),
-    "exploration": ("exploration", "mode"), "theta0": ("exploration", "theta0"),
-    "theta_final": ("exploration", "theta_final"), "theta_decay_steps": ("exploration", "decay_steps"),
-    "eps_start": ("exploration", "eps_start"), "eps_final": ("exploration", "eps_final"),
-    "exploration_off_step": ("exploration", "off_step"),
-    "noisy_acting_off_with_exploration": ("exploration", "noisy_acting_off"),
-}
-# Fields of grouped configs renamed since: (part, old name) -> new name.
-RENAMED: dict[tuple[str, str], str] = {("env", "reward_l"): "litter_divisor", ("env", "reward_h"): "entropy_divisor"}
-# Old fields where 0 meant "off" / "the preset's": None now.
-LEGACY_ZERO_IS_NONE = {"max_steps", "max_grad_norm", "huber_delta", "theta0", "exploration_off_step",
-                        "eval_every_env_steps", "checkpoint_every_chunks"}
-
-
-def from_legacy(flat: dict[str, Any]) -> dict[str, Any]:
-    """The grouped dict of an old flat config dict (unknown names are kept, for the error message)."""
-    grouped: dict[str, Any] = {part: {} for part in PARTS}
-    for name, value in flat.items():
-        if name in ("name", "seed"):
-            grouped[name] = value
-        elif name in LEGACY_FIELDS:
-            part, new = LEGACY_FIELDS[name]
-            grouped[part][new] = None if (name in LEGACY_ZERO_IS_NONE and value == 0) else value
-        else:
-            grouped[name] = value
-    return grouped

@@ -262,6 +262,25 @@ VIEWS = ("global", "egocentric", "egocentric_value", "egocentric_grid")
 # ---------------------------------------------------------------------------
 
 
+def _flatten_beside(x: Array, skip: Array | None) -> Array:
+    """(B, H, W, C) conv features -> (B, H*W*C), with the (B, K) `skip` features appended when given."""
+    x = x.reshape(x.shape[0], -1)
+    return x if skip is None else jnp.concatenate([x, skip], axis=-1)
+
+
+def local_cells(view: Array, radius: int) -> Array:
+    """(B, S, S, 2C) `egocentric_view`s -> (B, (2r+1)^2 C): the fine channels of the cells within `radius` of the agent.
+
+    The torsos' first layers are strided (8x8 stride 4, or 3x3 stride 2), so
+    one cell's worth of difference between the moves' targets reaches the
+    dense layer only through them; these raw cells reach it directly
+    (`QNetwork.local_radius`).
+    """
+    centre, channels = view.shape[1] // 2, view.shape[-1] // 2
+    crop = view[:, centre - radius: centre + radius + 1, centre - radius: centre + radius + 1, :channels]
+    return crop.reshape(crop.shape[0], -1)
+
+
 class ShallowTorso(nn.Module):
     """Atari / Nature-DQN torso of Figure 17, adapted to a 34x34 (or 29x29) input.
 
@@ -272,13 +291,12 @@ class ShallowTorso(nn.Module):
     """
 
     @nn.compact
-    def __call__(self, obs: Array, update_spectral: bool = False) -> Array:
+    def __call__(self, obs: Array, update_spectral: bool = False, skip: Array | None = None) -> Array:
         del update_spectral  # no spectral norm in this torso
         x = nn.relu(nn.Conv(32, (8, 8), strides=4, padding="SAME")(obs))
         x = nn.relu(nn.Conv(64, (4, 4), strides=2, padding="SAME")(x))
         x = nn.relu(nn.Conv(64, (3, 3), strides=1, padding="SAME")(x))
-        x = x.reshape(x.shape[0], -1)
-        return nn.relu(nn.Dense(512)(x))
+        return nn.relu(nn.Dense(512)(_flatten_beside(x, skip)))
 
 
 class ResidualBlock(nn.Module):
@@ -317,13 +335,13 @@ class DeepTorso(nn.Module):
     dense_features: int = 512
 
     @nn.compact
-    def __call__(self, obs: Array, update_spectral: bool = False) -> Array:
+    def __call__(self, obs: Array, update_spectral: bool = False, skip: Array | None = None) -> Array:
         x = nn.Conv(self.stage_channels[0], (3, 3), strides=2, padding="SAME")(obs)
         for stage, channels in enumerate(self.stage_channels):
             if stage > 0:
                 x = nn.Conv(channels, (3, 3), strides=2, padding="SAME")(nn.relu(x))
             x = ResidualBlock(channels)(x)
-        x = nn.relu(x).reshape(x.shape[0], -1)
+        x = _flatten_beside(nn.relu(x), skip)
         return nn.relu(SpectralNormDense(self.dense_features)(x, update_spectral))
 
 
@@ -374,6 +392,7 @@ class QNetwork(nn.Module):
     v_max: float = 10.0
     sigma0: float = 0.5
     env_params: Any = None  # mapping_jax EnvParams: only the value channel reads it
+    local_radius: int | None = None  # egocentric views: `local_cells` beside the torso's conv features
 
     @nn.compact
     def __call__(
@@ -393,10 +412,11 @@ class QNetwork(nn.Module):
             obs = egocentric_view(obs, value_channel(obs, self.env_params))
         elif self.view == "egocentric_grid":
             obs = grid_egocentric_view(obs)
+        skip = None if self.local_radius is None else local_cells(obs, self.local_radius)
         if self.torso == "deep":
-            features = DeepTorso()(obs, update_spectral)
+            features = DeepTorso()(obs, update_spectral, skip)
         elif self.torso == "shallow":
-            features = ShallowTorso()(obs)
+            features = ShallowTorso()(obs, skip=skip)
         else:
             raise ValueError(f"torso must be 'deep' or 'shallow', got {self.torso!r}")
 
@@ -445,4 +465,5 @@ def make_network(config, num_actions: int, env_params: Any = None) -> QNetwork:
         v_max=config.v_max,
         sigma0=config.sigma0,
         env_params=env_params,
+        local_radius=config.local_radius,
     )

@@ -15,7 +15,8 @@ import types
 import typing
 from typing import Any, Literal
 
-from agents.config import LEGACY_ZERO_IS_NONE, LEGACY_FIELDS, PARTS, TrainConfig
+from agents.config import PARTS, TrainConfig
+from agents.legacy import LEGACY_FIELDS, LEGACY_ZERO_IS_NONE
 
 
 def parse_value(name: str, kind: Any, text: str) -> Any:

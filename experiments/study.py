@@ -76,6 +76,8 @@ VARIANTS: dict[str, Variant] = {
     "value_gan150": Variant("cpu_value", ("generated_maps=150",)),  # 67 real + 150 GAN training maps (the paper: 220)
     "value_centre": Variant("cpu_value", ("train_start=centre",)),  # every training episode starts where evaluation does
     "value_lr_decay": Variant("cpu_value", ("lr_final=2.5e-5",)),  # lr cosine-decayed to a tenth over the run
+    "value_n5": Variant("cpu_value", ("n_step=5",)),  # 5-step returns: the first moves' targets see more real reward
+    "value_local7": Variant("cpu_value", ("local_radius=7",)),  # the 15 x 15 cells around the agent, raw, into the dense layer
 }
 
 

@@ -115,6 +115,12 @@ def test_each_agent_centred_view_needs_its_env():
         get_config("cpu", network=dict(view="egocentric_grid"))
     assert get_config("cpu_value").env.network_env_params() == get_config("cpu_value").env.params()
     assert get_config("coverage").env.network_env_params() is None
+    for view in ("global", "egocentric_grid"):  # the local cells are read from the mapping env's egocentric view
+        with pytest.raises(ValueError, match=f"local_radius must be >= 1 .* on an egocentric mapping view, got 3 with view='{view}'"):
+            NetworkConfig(view=view, local_radius=3)
+    with pytest.raises(ValueError, match="local_radius must be >= 1"):
+        NetworkConfig(view="egocentric", local_radius=0)
+    assert NetworkConfig(view="egocentric_value", local_radius=3).local_radius == 3
 
 
 def test_inf_only_where_it_means_something_and_ints_become_floats():

@@ -235,6 +235,59 @@ def test_egocentric_view_matches_numpy_and_centres_the_agent(preset):
         np.testing.assert_allclose(views[b], _egocentric_numpy(np.asarray(obs[b]), np.asarray(extra[b])), atol=1e-6)
 
 
+def test_local_cells_are_the_map_cells_around_the_agent():
+    """`local_cells` of an egocentric view: the obs's height, belief and entropy (and extra map) at the agent's
+    cell + (di, dj), |di|, |dj| <= r, in that order, the outside values off the map (agents near a border too)."""
+    from agents.networks import agent_cell, egocentric_view, local_cells
+    from mapping_jax.env import reset
+    from mapping_jax.types import EnvParams
+    from tests.conftest import random_bank
+
+    params, radius = EnvParams.large(), 7
+    bank = random_bank(params, n=2)
+    obs, _ = jax.jit(jax.vmap(lambda k: reset(k, params, bank)))(jax.random.split(jax.random.PRNGKey(6), 6))
+    obs = np.array(obs)
+    obs[:, :, :, 3] = -1.0
+    cells = [(1, 2), (30, 31), (16, 16), (0, 0), (5, 27), (31, 0)]  # place the agent, some near a border
+    for b, (x, y) in enumerate(cells):
+        obs[b, x + 1, y + 1, 3] = 0.5
+    extra = np.asarray(jax.random.uniform(jax.random.PRNGKey(7), (6, 32, 32)))
+    got = np.asarray(jax.jit(local_cells, static_argnums=1)(egocentric_view(jnp.asarray(obs), jnp.asarray(extra)), radius))
+    assert got.shape == (6, 15 * 15 * 5)
+    for b, (x, y) in enumerate(cells):
+        assert tuple(np.asarray(agent_cell(obs[b]))) == (x, y)
+        expected = []
+        for i in range(x - radius, x + radius + 1):
+            for j in range(y - radius, y + radius + 1):
+                if 0 <= i < 32 and 0 <= j < 32:
+                    expected.append([*obs[b, i + 1, j + 1, :3], extra[b, i, j], 1.0])
+                else:
+                    expected.append([1.0, 0.0, -1.0, 0.0, -1.0])
+        np.testing.assert_allclose(got[b], np.ravel(expected), atol=1e-6)
+
+
+def test_local_cells_reach_the_dense_layer_and_off_is_the_plain_network():
+    from agents.networks import make_network
+    from agents.presets import get_config
+
+    config = get_config("cpu_value", network=dict(local_radius=2))
+    obs = jnp.zeros((2, 34, 34, 5)).at[..., 3].set(-1.0).at[:, 5, 7, 3].set(0.2)
+    local = make_network(config.network, 8, config.env.network_env_params())
+    variables = local.init(jax.random.PRNGKey(1), obs)
+    assert variables["params"]["ShallowTorso_0"]["Dense_0"]["kernel"].shape == (4 * 4 * 64 + 5 * 5 * 5, 512)
+    plain = make_network(get_config("cpu_value").network, 8, config.env.network_env_params())
+    conv = {k: v for k, v in variables["params"]["ShallowTorso_0"].items() if k.startswith("Conv")}
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), conv,
+                                     {k: v for k, v in plain.init(jax.random.PRNGKey(1), obs)["params"]["ShallowTorso_0"].items()
+                                      if k.startswith("Conv")}))
+    # one cell beside the agent moves the local net's Q through the skip, even with every conv weight zeroed
+    zeroed = jax.tree.map(jnp.zeros_like, variables)
+    zeroed["params"]["ShallowTorso_0"]["Dense_0"] = variables["params"]["ShallowTorso_0"]["Dense_0"]
+    zeroed["params"]["advantage"] = variables["params"]["advantage"]
+    q = lambda o: local.apply(zeroed, o).q_values
+    assert not np.allclose(q(obs), q(obs.at[:, 7, 7, 0].set(0.9)))
+
+
 def test_egocentric_view_is_translation_equivariant():
     """The same surroundings at two absolute places give the same central view."""
     from agents.networks import egocentric_view
