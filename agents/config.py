@@ -162,11 +162,12 @@ class NetworkConfig(_Part):
 
     algorithm: Literal["rainbow", "dddqn"] = "rainbow"
     torso: Literal["deep", "shallow"] = "deep"
-    # the observation as it is | agent-centred (networks.egocentric_view) | agent-centred plus the
-    # reward each cell still pays under the litter's depth prior (networks.value_channel) | the coverage
-    # gridworld's agent-centred view (networks.grid_egocentric_view)
+    # the observation as it is | agent-centred (views.egocentric_view) | agent-centred plus the
+    # reward each cell still pays under the litter's depth prior (views.value_channel) | the coverage
+    # gridworld's agent-centred view (views.grid_egocentric_view)
     view: Literal["global", "egocentric", "egocentric_value", "egocentric_grid"] = "global"
     local_radius: Optional[int] = None  # None = off; r: the (2r+1)^2 cells around the agent, raw, into the dense layer
+    move_values: bool = False  # each move's sensing rate (the planner's value map at its pose) into the dense layer
     dueling: bool = True
     num_atoms: int = 51
     v_min: float = -10.0
@@ -186,6 +187,8 @@ class NetworkConfig(_Part):
             (self.local_radius is None or (self.local_radius >= 1 and VIEW_ENV.get(self.view) == "mapping"),
              f"local_radius must be >= 1 (None = off) on an egocentric mapping view, got {self.local_radius} "
              f"with view={self.view!r}"),
+            (not self.move_values or VIEW_ENV.get(self.view) == "mapping",
+             f"move_values needs an egocentric mapping view, got view={self.view!r}"),
         ]
 
 

@@ -36,8 +36,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mapping_jax import gridworld
-from mapping_jax.litter import litter_prior, remaining_reward
+from agents.views import VIEWS, egocentric_view, grid_egocentric_view, local_cells, move_values, value_channel
 
 Array = jax.Array
 
@@ -149,115 +148,6 @@ class SpectralNormDense(nn.Module):
 
 
 # ---------------------------------------------------------------------------
-# Views: what the torso sees of the observation
-# ---------------------------------------------------------------------------
-
-# Values of the egocentric channels outside the operating area: a wall of
-# maximal height, no belief, nothing left to discover, nothing to gain, "outside".
-_OUTSIDE = (1.0, 0.0, -1.0, 0.0, -1.0)
-
-
-def agent_cell(obs: Array) -> Array:
-    """(2,) int32 (x, y) map cell of the agent, read from the position channel of one obs.
-
-    The position channel is -1 everywhere but at the agent's padded cell,
-    where it is 2 z / (Z - 1) - 1 > -1 (the agent always flies at z >= 1).
-    """
-    flat = jnp.argmax(obs[..., 3].reshape(-1))
-    width = obs.shape[1]
-    return jnp.stack([flat // width - 1, flat % width - 1]).astype(jnp.int32)
-
-
-def value_channel(obs: Array, params) -> Array:
-    """(B, X+2, Y+2, 5) observations -> (B, X, Y) float32 reward each cell still pays, scaled to [0, 1].
-
-    `mapping_jax.litter.remaining_reward` (as the planner's `remaining_value`), read from the observation alone: the
-    height channel gives the integer heights and with them the depth prior of
-    the litter (`mapping_jax.litter.litter_prior`, the section-5 placement
-    rule in expectation), the belief channel gives the log-odds l = 2 atanh(2b - 1).
-    A cell pays q / l_reward while l < log 999 (it is not labelled litter yet),
-    q = sigmoid(logit(prior) + l) the posterior of litter, and 1 / h_reward
-    while |l| < the discovery threshold; the sum is divided by
-    1 / l_reward + 1 / h_reward. (L and D are the env's permanent sets; from
-    the observation a cell whose belief fell back below a threshold counts
-    again, which the env would not pay: a feature, not the reward.)
-    """
-    levels = params.grid_shape[2]
-    interior = obs[:, 1:-1, 1:-1]
-    heights = jnp.round((interior[..., 0] + 1.0) * (levels - 1) / 2.0).astype(jnp.int32)
-    prior = jnp.clip(jax.vmap(lambda h: litter_prior(h, params))(heights), 1e-4, 1.0 - 1e-4)
-    logodds = 2.0 * jnp.arctanh(jnp.clip(interior[..., 1], -1.0 + 1e-6, 1.0 - 1e-6))
-    q = jax.nn.sigmoid(jnp.log(prior) - jnp.log1p(-prior) + logodds)
-    value = remaining_reward(q, logodds >= params.litter_logodds, jnp.abs(logodds) >= params.discovered_logodds, params)
-    return value / (1.0 / params.litter_divisor + 1.0 / params.entropy_divisor)
-
-
-def egocentric_view(obs: Array, extra: Array | None = None) -> Array:
-    """(B, X+2, Y+2, 5) observations -> (B, S, S, 8) two-scale agent-centred views ((B, S, S, 10) with `extra`).
-
-    The map's height, belief and entropy channels (plus `extra` (B, X, Y),
-    e.g. `value_channel`, when given) and an inside/outside channel are
-    re-centred on the agent's cell (`agent_cell`, so the view is a function
-    of the observation alone) on a 2S x 2S canvas, S = the next even number
-    >= max(X, Y): from any cell the whole map is on it. Cells off the map take
-    the `_OUTSIDE` values. Two S x S views of these C = 4 (5) maps are
-    stacked on channels:
-
-      channels 0..C-1   fine:   the central S x S crop (agent at [S/2, S/2]), full resolution;
-      channels C..2C-1  coarse: the whole canvas, 2 x 2 average-pooled (agent in cell [S/2, S/2]).
-
-    Translation-equivariance of the convolutions then applies to the agent's
-    surroundings: "unexplored valley two cells to my left" looks the same
-    wherever the agent is. Rotation and altitude channels are dropped: for the
-    planar action sets they are constant.
-    """
-    size_x, size_y = obs.shape[1] - 2, obs.shape[2] - 2
-    size = max(size_x, size_y) + max(size_x, size_y) % 2  # S
-    outside = _OUTSIDE if extra is not None else _OUTSIDE[:3] + _OUTSIDE[4:]
-    fill = jnp.asarray(outside, obs.dtype)
-    channels = len(outside)
-    extra = jnp.zeros(obs.shape[:1] + (size_x, size_y, 0), obs.dtype) if extra is None else extra[..., None]
-
-    def one(o: Array, e: Array) -> Array:
-        maps = jnp.concatenate([o[1:-1, 1:-1, :3], e, jnp.ones((size_x, size_y, 1), o.dtype)], axis=-1)
-        canvas = jnp.pad(maps - fill, ((size, size), (size, size), (0, 0))) + fill
-        x, y = agent_cell(o)
-        view = jax.lax.dynamic_slice(canvas, (x, y, 0), (2 * size, 2 * size, channels))  # agent at [S, S]
-        fine = view[size // 2: size // 2 + size, size // 2: size // 2 + size]
-        coarse = view.reshape(size, 2, size, 2, channels).mean(axis=(1, 3))
-        return jnp.concatenate([fine, coarse], axis=-1)
-
-    return jax.vmap(one)(obs, extra.astype(obs.dtype))
-
-
-def grid_egocentric_view(obs: Array) -> Array:
-    """(B, H, W, 3) coverage-gridworld observations -> (B, 2H-1, 2W-1, 3) agent-centred views.
-
-    The obstacle and entropy channels and an on-the-grid channel, re-centred on
-    the agent's cell (`mapping_jax.gridworld.agent_cell`) so that the agent sits at
-    [H-1, W-1] and the whole grid is in view from any cell. Off the grid is a
-    wall: obstacle 1, entropy 0, on-the-grid 0. The agent channel is dropped
-    (it would be constant). As for the mapping env's `egocentric_view`, a
-    convolution then reads "the free cell left of me still has entropy" at the
-    same place wherever the agent is; on the global 12 x 12 image the strided
-    torsos blur the one-pixel agent away.
-    """
-    height, width = obs.shape[1], obs.shape[2]
-    fill = jnp.asarray((1.0, 0.0, 0.0), obs.dtype)
-
-    def one(o: Array) -> Array:
-        x, y = gridworld.agent_cell(o)
-        maps = jnp.stack([o[..., 0], o[..., 1], jnp.ones((height, width), o.dtype)], axis=-1)
-        canvas = jnp.pad(maps - fill, ((height - 1, height - 1), (width - 1, width - 1), (0, 0))) + fill
-        return jax.lax.dynamic_slice(canvas, (x, y, 0), (2 * height - 1, 2 * width - 1, 3))
-
-    return jax.vmap(one)(obs)
-
-
-VIEWS = ("global", "egocentric", "egocentric_value", "egocentric_grid")
-
-
-# ---------------------------------------------------------------------------
 # Torsos: (B, H, W, C) -> (B, F) features
 # ---------------------------------------------------------------------------
 
@@ -266,19 +156,6 @@ def _flatten_beside(x: Array, skip: Array | None) -> Array:
     """(B, H, W, C) conv features -> (B, H*W*C), with the (B, K) `skip` features appended when given."""
     x = x.reshape(x.shape[0], -1)
     return x if skip is None else jnp.concatenate([x, skip], axis=-1)
-
-
-def local_cells(view: Array, radius: int) -> Array:
-    """(B, S, S, 2C) `egocentric_view`s -> (B, (2r+1)^2 C): the fine channels of the cells within `radius` of the agent.
-
-    The torsos' first layers are strided (8x8 stride 4, or 3x3 stride 2), so
-    one cell's worth of difference between the moves' targets reaches the
-    dense layer only through them; these raw cells reach it directly
-    (`QNetwork.local_radius`).
-    """
-    centre, channels = view.shape[1] // 2, view.shape[-1] // 2
-    crop = view[:, centre - radius: centre + radius + 1, centre - radius: centre + radius + 1, :channels]
-    return crop.reshape(crop.shape[0], -1)
 
 
 class ShallowTorso(nn.Module):
@@ -393,6 +270,7 @@ class QNetwork(nn.Module):
     sigma0: float = 0.5
     env_params: Any = None  # mapping_jax EnvParams: only the value channel reads it
     local_radius: int | None = None  # egocentric views: `local_cells` beside the torso's conv features
+    move_values: bool = False  # mapping env: `move_values` beside them too
 
     @nn.compact
     def __call__(
@@ -403,16 +281,23 @@ class QNetwork(nn.Module):
     ) -> QNetworkOutput:
         if self.view not in VIEWS:
             raise ValueError(f"view must be one of {', '.join(VIEWS)}, got {self.view!r}")
-        batch = obs.shape[0]
+        value_view, needs_value = self.view == "egocentric_value", self.view == "egocentric_value" or self.move_values
+        if needs_value and self.env_params is None:
+            raise ValueError("view='egocentric_value' (and move_values) needs the env's parameters (QNetwork.env_params)")
+        batch, raw = obs.shape[0], obs
+        value = value_channel(obs, self.env_params) if needs_value else None
         if self.view == "egocentric":
             obs = egocentric_view(obs)
-        elif self.view == "egocentric_value":
-            if self.env_params is None:
-                raise ValueError("view='egocentric_value' needs the env's parameters (QNetwork.env_params)")
-            obs = egocentric_view(obs, value_channel(obs, self.env_params))
+        elif value_view:
+            obs = egocentric_view(obs, value)
         elif self.view == "egocentric_grid":
             obs = grid_egocentric_view(obs)
-        skip = None if self.local_radius is None else local_cells(obs, self.local_radius)
+        skip = []  # features handed to the torso's dense layer directly
+        if self.move_values:
+            skip.append(move_values(raw, value, self.env_params))
+        if self.local_radius is not None:
+            skip.append(local_cells(obs, self.local_radius))
+        skip = jnp.concatenate(skip, axis=-1) if skip else None
         if self.torso == "deep":
             features = DeepTorso()(obs, update_spectral, skip)
         elif self.torso == "shallow":
@@ -466,4 +351,5 @@ def make_network(config, num_actions: int, env_params: Any = None) -> QNetwork:
         sigma0=config.sigma0,
         env_params=env_params,
         local_radius=config.local_radius,
+        move_values=config.move_values,
     )

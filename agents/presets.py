@@ -74,10 +74,10 @@ PRESETS: dict[str, TrainConfig] = {
     "rainbow_large_collision_free": _with(_PAPER_RAINBOW, env=dict(collision_free=True)),
     "cpu": _CPU,
     # The learning study's best setting so far (experiments/study.py): the network sees an
-    # agent-centred two-scale view (networks.egocentric_view) and the envs' episodes are staggered.
+    # agent-centred two-scale view (views.egocentric_view) and the envs' episodes are staggered.
     "cpu_ego": _with(_CPU, network=dict(view="egocentric"), schedule=dict(stagger_starts=True)),
     # cpu_ego plus the value channel: the reward each cell still pays under the litter's depth prior
-    # (networks.value_channel), read from the observation; the study's best (results/study.md),
+    # (views.value_channel), read from the observation; the study's best (results/study.md),
     # on the schedule its three seeds were trained with (720k env steps, about 90 minutes with three at once).
     "cpu_value": _with(_CPU, network=dict(view="egocentric_value"),
                        exploration=dict(decay_steps=360_000, off_step=576_000),
@@ -99,7 +99,7 @@ PRESETS: dict[str, TrainConfig] = {
                                 checkpoint_every_chunks=1),
     ),
     # Section 4, Figures 7-8: coverage of a 2D obstacle grid, collision-free, shallow torso on the agent-centred
-    # view (networks.grid_egocentric_view; on the global 12 x 12 image the learner did not learn these layouts).
+    # view (views.grid_egocentric_view; on the global 12 x 12 image the learner did not learn these layouts).
     "coverage": TrainConfig(
         env=EnvConfig(kind="coverage", layout="random", collision_free=True, max_steps=100),
         network=NetworkConfig(algorithm="rainbow", torso="shallow", view="egocentric_grid", v_min=-2.0, v_max=20.0),

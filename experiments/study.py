@@ -78,6 +78,12 @@ VARIANTS: dict[str, Variant] = {
     "value_lr_decay": Variant("cpu_value", ("lr_final=2.5e-5",)),  # lr cosine-decayed to a tenth over the run
     "value_n5": Variant("cpu_value", ("n_step=5",)),  # 5-step returns: the first moves' targets see more real reward
     "value_local7": Variant("cpu_value", ("local_radius=7",)),  # the 15 x 15 cells around the agent, raw, into the dense layer
+    "value_move": Variant("cpu_value", ("move_values=true",)),  # each move's sensing rate (the planner's value map)
+    # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
+    "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
+    "value_terminal": Variant("cpu_value", ("collision_free=false",)),  # collisions end the episode (not collision-free)
+    "value_td_priority": Variant("cpu_value", ("priority=td",)),  # plain |TD| priorities instead of eq. 31
+    "value_linear_eps": Variant("cpu_value", ("exploration.mode=linear",)),  # linear epsilon instead of eq. 30
 }
 
 

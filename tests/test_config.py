@@ -121,6 +121,9 @@ def test_each_agent_centred_view_needs_its_env():
     with pytest.raises(ValueError, match="local_radius must be >= 1"):
         NetworkConfig(view="egocentric", local_radius=0)
     assert NetworkConfig(view="egocentric_value", local_radius=3).local_radius == 3
+    with pytest.raises(ValueError, match="move_values needs an egocentric mapping view, got view='global'"):
+        NetworkConfig(move_values=True)
+    assert NetworkConfig(view="egocentric", move_values=True).move_values
 
 
 def test_inf_only_where_it_means_something_and_ints_become_floats():
