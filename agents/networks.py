@@ -245,8 +245,9 @@ def categorical_support(num_atoms: int, v_min: float, v_max: float) -> Array:
 class QNetwork(nn.Module):
     """Q-network for DDDQN (distributional=False, noisy=False) and Rainbow.
 
-    Architecture: torso ("deep" = `DeepTorso`, "shallow" = `ShallowTorso`)
-    -> head. The head is one (noisy) dense layer per stream: with
+    Architecture: view (`agents.views`) -> torso ("deep" = `DeepTorso`,
+    "shallow" = `ShallowTorso`; `local_cells` and `move_values`, when on,
+    join its conv features at its dense layer) -> head. The head is one (noisy) dense layer per stream: with
     dueling=True a value stream (1 x N outputs) and an advantage stream
     (A x N outputs) combined by `dueling_combine`; N = num_atoms for C51,
     N = 1 otherwise. Only the head is noisy ("the last layer is modified to
@@ -268,7 +269,7 @@ class QNetwork(nn.Module):
     v_min: float = -10.0
     v_max: float = 10.0
     sigma0: float = 0.5
-    env_params: Any = None  # mapping_jax EnvParams: only the value channel reads it
+    env_params: Any = None  # mapping_jax EnvParams: only the value channel and move_values read it
     local_radius: int | None = None  # egocentric views: `local_cells` beside the torso's conv features
     move_values: bool = False  # mapping env: `move_values` beside them too
 
@@ -281,14 +282,14 @@ class QNetwork(nn.Module):
     ) -> QNetworkOutput:
         if self.view not in VIEWS:
             raise ValueError(f"view must be one of {', '.join(VIEWS)}, got {self.view!r}")
-        value_view, needs_value = self.view == "egocentric_value", self.view == "egocentric_value" or self.move_values
+        needs_value = self.view == "egocentric_value" or self.move_values
         if needs_value and self.env_params is None:
             raise ValueError("view='egocentric_value' (and move_values) needs the env's parameters (QNetwork.env_params)")
         batch, raw = obs.shape[0], obs
         value = value_channel(obs, self.env_params) if needs_value else None
         if self.view == "egocentric":
             obs = egocentric_view(obs)
-        elif value_view:
+        elif self.view == "egocentric_value":
             obs = egocentric_view(obs, value)
         elif self.view == "egocentric_grid":
             obs = grid_egocentric_view(obs)

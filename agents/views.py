@@ -40,6 +40,20 @@ def agent_cell(obs: Array) -> Array:
     return jnp.stack([flat // width - 1, flat % width - 1]).astype(jnp.int32)
 
 
+def _heights_and_logodds(obs: Array, params) -> tuple[Array, Array]:
+    """One (X+2, Y+2, 5) observation -> (X, Y) int32 heights and float32 log-odds l = 2 atanh(2b - 1)."""
+    levels = params.grid_shape[2]
+    interior = obs[1:-1, 1:-1]
+    heights = jnp.round((interior[..., 0] + 1.0) * (levels - 1) / 2.0).astype(jnp.int32)
+    return heights, 2.0 * jnp.arctanh(jnp.clip(interior[..., 1], -1.0 + 1e-6, 1.0 - 1e-6))
+
+
+def _posterior(heights: Array, logodds: Array, params) -> Array:
+    """q = P(litter) from the depth prior (`litter_prior`, clipped to [1e-4, 1 - 1e-4]) and the belief."""
+    prior = jnp.clip(litter_prior(heights, params), 1e-4, 1.0 - 1e-4)
+    return jax.nn.sigmoid(jnp.log(prior) - jnp.log1p(-prior) + logodds)
+
+
 def value_channel(obs: Array, params) -> Array:
     """(B, X+2, Y+2, 5) observations -> (B, X, Y) float32 reward each cell still pays, scaled to [0, 1].
 
@@ -136,20 +150,6 @@ def local_cells(view: Array, radius: int) -> Array:
     centre, channels = view.shape[1] // 2, view.shape[-1] // 2
     crop = view[:, centre - radius: centre + radius + 1, centre - radius: centre + radius + 1, :channels]
     return crop.reshape(crop.shape[0], -1)
-
-
-def _heights_and_logodds(obs: Array, params) -> tuple[Array, Array]:
-    """One (X+2, Y+2, 5) observation -> (X, Y) int32 heights and float32 log-odds l = 2 atanh(2b - 1)."""
-    levels = params.grid_shape[2]
-    interior = obs[1:-1, 1:-1]
-    heights = jnp.round((interior[..., 0] + 1.0) * (levels - 1) / 2.0).astype(jnp.int32)
-    return heights, 2.0 * jnp.arctanh(jnp.clip(interior[..., 1], -1.0 + 1e-6, 1.0 - 1e-6))
-
-
-def _posterior(heights: Array, logodds: Array, params) -> Array:
-    """q = P(litter) from the depth prior (`litter_prior`, clipped to [1e-4, 1 - 1e-4]) and the belief."""
-    prior = jnp.clip(litter_prior(heights, params), 1e-4, 1.0 - 1e-4)
-    return jax.nn.sigmoid(jnp.log(prior) - jnp.log1p(-prior) + logodds)
 
 
 def move_values(obs: Array, value: Array, params) -> Array:

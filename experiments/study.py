@@ -81,6 +81,8 @@ VARIANTS: dict[str, Variant] = {
     "value_move": Variant("cpu_value", ("move_values=true",)),  # each move's sensing rate (the planner's value map)
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
+    "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
+    "value_deep": Variant("cpu_value", ("torso=deep",)),  # the deep residual torso (Figure 18: deep beats shallow)
     "value_terminal": Variant("cpu_value", ("collision_free=false",)),  # collisions end the episode (not collision-free)
     "value_td_priority": Variant("cpu_value", ("priority=td",)),  # plain |TD| priorities instead of eq. 31
     "value_linear_eps": Variant("cpu_value", ("exploration.mode=linear",)),  # linear epsilon instead of eq. 30
