@@ -10,7 +10,9 @@ torso, many parallel envs, larger learning rate, smaller buffer); `cpu_ego`,
 `cpu` with the egocentric view and staggered episode starts; `cpu_value`,
 `cpu_ego` plus a channel of the reward each cell still pays under the
 litter's depth prior; `cpu_value_2h`, `cpu_value` on a schedule that fills
-two hours of the 2-core machine for one run alone; `tiny`
+two hours of the 2-core machine for one run alone; `cpu_move`,
+`cpu_move_2h`, the same two with each move's sensing rate beside the
+torso's features (`agents.views.move_values`); `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -87,6 +89,14 @@ PRESETS: dict[str, TrainConfig] = {
     "cpu_value_2h": _with(_CPU, network=dict(view="egocentric_value"),
                           exploration=dict(decay_steps=960_000, off_step=1_536_000),
                           schedule=dict(stagger_starts=True, total_env_steps=1_920_000)),
+    # cpu_value plus each move's sensing rate (views.move_values, the planner's value map at the pose the move
+    # leads to) at the torso's dense layer; its own 720k and two-hour schedules are cpu_value's and cpu_value_2h's.
+    "cpu_move": _with(_CPU, network=dict(view="egocentric_value", move_values=True),
+                      exploration=dict(decay_steps=360_000, off_step=576_000),
+                      schedule=dict(stagger_starts=True, total_env_steps=720_000)),
+    "cpu_move_2h": _with(_CPU, network=dict(view="egocentric_value", move_values=True),
+                         exploration=dict(decay_steps=960_000, off_step=1_536_000),
+                         schedule=dict(stagger_starts=True, total_env_steps=1_920_000)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

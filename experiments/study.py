@@ -69,6 +69,7 @@ VARIANTS: dict[str, Variant] = {
     # Finalists: presets on their own (full) schedule.
     "cpu_value": Variant("cpu_value"),
     "cpu_value_2h": Variant("cpu_value_2h"),
+    "cpu_move_2h": Variant("cpu_move_2h"),
     # cpu_value with one change, on its schedule (720k env steps, so the 3 cpu_value seeds are the control).
     "value_h100": Variant("cpu_value", ("entropy_divisor=100",)),  # less entropy reward (the paper's h = 100)
     "value_gamma99": Variant("cpu_value", ("gamma=0.99",)),  # a longer horizon
