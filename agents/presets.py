@@ -57,6 +57,11 @@ _CPU = TrainConfig(
                             iterations_per_chunk=250, eval_every_env_steps=100_000, checkpoint_every_chunks=10),
 )
 
+_CPU_VALUE = _with(_CPU, network=dict(view="egocentric_value"), exploration=dict(decay_steps=360_000, off_step=576_000),
+                   schedule=dict(stagger_starts=True, total_env_steps=720_000))
+_CPU_VALUE_2H = _with(_CPU_VALUE, exploration=dict(decay_steps=960_000, off_step=1_536_000),
+                      schedule=dict(total_env_steps=1_920_000))
+
 PRESETS: dict[str, TrainConfig] = {
     # Section 5.1: DDDQN on the small map, l = 10, h = 100, Adam 1e-7, 800 steps, exploration never off.
     "dddqn_small": _with(
@@ -81,22 +86,14 @@ PRESETS: dict[str, TrainConfig] = {
     # cpu_ego plus the value channel: the reward each cell still pays under the litter's depth prior
     # (views.value_channel), read from the observation; the study's best (results/study.md),
     # on the schedule its three seeds were trained with (720k env steps, about 90 minutes with three at once).
-    "cpu_value": _with(_CPU, network=dict(view="egocentric_value"),
-                       exploration=dict(decay_steps=360_000, off_step=576_000),
-                       schedule=dict(stagger_starts=True, total_env_steps=720_000)),
+    "cpu_value": _CPU_VALUE,
     # cpu_value on a schedule that fills two hours of this 2-core machine for one run alone: 1.92M env steps,
     # 119k updates (about 105 minutes at ~300 env steps/s, plus validation), exploration scaled with it.
-    "cpu_value_2h": _with(_CPU, network=dict(view="egocentric_value"),
-                          exploration=dict(decay_steps=960_000, off_step=1_536_000),
-                          schedule=dict(stagger_starts=True, total_env_steps=1_920_000)),
+    "cpu_value_2h": _CPU_VALUE_2H,
     # cpu_value plus each move's sensing rate (views.move_values, the planner's value map at the pose the move
     # leads to) at the torso's dense layer; its own 720k and two-hour schedules are cpu_value's and cpu_value_2h's.
-    "cpu_move": _with(_CPU, network=dict(view="egocentric_value", move_values=True),
-                      exploration=dict(decay_steps=360_000, off_step=576_000),
-                      schedule=dict(stagger_starts=True, total_env_steps=720_000)),
-    "cpu_move_2h": _with(_CPU, network=dict(view="egocentric_value", move_values=True),
-                         exploration=dict(decay_steps=960_000, off_step=1_536_000),
-                         schedule=dict(stagger_starts=True, total_env_steps=1_920_000)),
+    "cpu_move": _with(_CPU_VALUE, network=dict(move_values=True)),
+    "cpu_move_2h": _with(_CPU_VALUE_2H, network=dict(move_values=True)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

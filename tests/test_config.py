@@ -195,3 +195,11 @@ def test_cli_resolves_preset_steps_seed_and_sets(tmp_path):
     assert (config.schedule.total_env_steps, config.seed, config.optimiser.lr, config.replay.n_step) == (8000, 3, 1e-4, 5)
     with pytest.raises(SystemExit):
         build_parser().parse_args(["--config", "unknown", "--out", "x"])
+
+
+def test_cpu_move_presets_are_cpu_value_with_move_values():
+    """The study compares cpu_move(_2h) with cpu_value(_2h) as one change: nothing else may differ."""
+    for move, value in (("cpu_move", "cpu_value"), ("cpu_move_2h", "cpu_value_2h")):
+        a, b = get_config(move), get_config(value)
+        assert a.network.move_values and not b.network.move_values
+        assert dataclasses.replace(a, name=b.name, network=dataclasses.replace(a.network, move_values=False)) == b
