@@ -247,10 +247,10 @@ class QNetwork(nn.Module):
 
     Architecture: view (`agents.views`) -> torso ("deep" = `DeepTorso`,
     "shallow" = `ShallowTorso`; `local_cells` and `move_values`, when on,
-    join its conv features at its dense layer) -> head. The head is one (noisy) dense layer per stream: with
-    dueling=True a value stream (1 x N outputs) and an advantage stream
-    (A x N outputs) combined by `dueling_combine`; N = num_atoms for C51,
-    N = 1 otherwise. Only the head is noisy ("the last layer is modified to
+    join its conv features at its dense layer) -> head. The head is one
+    (noisy) dense layer per stream: with dueling=True a value stream (1 x N
+    outputs) and an advantage stream (A x N outputs) combined by
+    `dueling_combine`; N = num_atoms for C51, N = 1 otherwise. Only the head is noisy ("the last layer is modified to
     be a noisy layer", section 5.2).
 
     __call__(obs (B,H,W,C) float32, noise_key=None, update_spectral=False)

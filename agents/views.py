@@ -1,8 +1,8 @@
 """What the Q-network sees: transforms of the observation, computed from the observation alone.
 
-Every function here reads a batch of observations (and, for the mapping env's
-value features, its EnvParams) and nothing else, so acting, replay and
-evaluation are unchanged by the choice (`agents.config.NetworkConfig.view`,
+Every function here reads a batch of observations (or views made from them,
+and for the mapping env's value features its EnvParams) and nothing else, so
+acting, replay and evaluation are unchanged by the choice (`agents.config.NetworkConfig.view`,
 `local_radius`, `move_values`):
 
   egocentric_view       the maps re-centred on the agent, at two scales
@@ -161,8 +161,11 @@ def move_values(obs: Array, value: Array, params) -> Array:
     unscaled) times the ray's log-ratio logit(c) / log 999, the fraction of
     the evidence that labels a fresh cell. It is the planner's estimate of
     the reward per step of sensing from there; moves off the map or into the
-    seafloor get 0 (the legal mask rules them out anyway).
+    seafloor get 0 (the legal mask rules them out anyway). Planar action sets
+    only (the attitude stays the identity), as for the planner.
     """
+    if params.action_set not in ("planar4", "planar8"):  # the rays are cast with the identity attitude
+        raise ValueError(f"move_values needs a planar action set (planar4, planar8), got {params.action_set!r}")
     size_x, size_y, levels = params.grid_shape
     moves = action_table(params)[0][:, :2]
     scale = 1.0 / params.litter_divisor + 1.0 / params.entropy_divisor

@@ -202,3 +202,6 @@ def test_move_values_are_the_planners_value_map_at_each_move():
         np.testing.assert_allclose(got[b][legal], rates[targets[:, 0] * 32 + targets[:, 1]], rtol=1e-4, atol=1e-6)
         np.testing.assert_array_equal(got[b][~legal], 0.0)
         assert np.ptp(got[b][legal]) > 0  # the moves differ: the test compares something
+    with pytest.raises(ValueError, match="move_values needs a planar action set"):
+        full = EnvParams.large(action_set="full")
+        move_values(obs, value_channel(obs, full), full)
