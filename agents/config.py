@@ -168,6 +168,7 @@ class NetworkConfig(_Part):
     view: Literal["global", "egocentric", "egocentric_value", "egocentric_grid"] = "global"
     local_radius: Optional[int] = None  # None = off; r: the (2r+1)^2 cells around the agent, raw, into the dense layer
     move_values: bool = False  # each move's sensing rate (the planner's value map at its pose) into the dense layer
+    pose_radius: Optional[int] = None  # None = off; r: the value map at the (2r+1)^2 poses within r moves, too
     dueling: bool = True
     num_atoms: int = 51
     v_min: float = -10.0
@@ -189,6 +190,9 @@ class NetworkConfig(_Part):
              f"with view={self.view!r}"),
             (not self.move_values or VIEW_ENV.get(self.view) == "mapping",
              f"move_values needs an egocentric mapping view, got view={self.view!r}"),
+            (self.pose_radius is None or (self.pose_radius >= 1 and VIEW_ENV.get(self.view) == "mapping"),
+             f"pose_radius must be >= 1 (None = off) on an egocentric mapping view, got {self.pose_radius} "
+             f"with view={self.view!r}"),
         ]
 
 

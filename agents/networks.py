@@ -36,7 +36,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from agents.views import VIEWS, egocentric_view, grid_egocentric_view, local_cells, move_values, value_channel
+from agents.views import (VIEWS, egocentric_view, grid_egocentric_view, local_cells, move_values, pose_values,
+                          square_offsets, value_channel)
 
 Array = jax.Array
 
@@ -246,7 +247,7 @@ class QNetwork(nn.Module):
     """Q-network for DDDQN (distributional=False, noisy=False) and Rainbow.
 
     Architecture: view (`agents.views`) -> torso ("deep" = `DeepTorso`,
-    "shallow" = `ShallowTorso`; `local_cells` and `move_values`, when on,
+    "shallow" = `ShallowTorso`; `local_cells`, `move_values` and `pose_values`, when on,
     join its conv features at its dense layer) -> head. The head is one
     (noisy) dense layer per stream: with dueling=True a value stream (1 x N
     outputs) and an advantage stream (A x N outputs) combined by
@@ -269,9 +270,10 @@ class QNetwork(nn.Module):
     v_min: float = -10.0
     v_max: float = 10.0
     sigma0: float = 0.5
-    env_params: Any = None  # mapping_jax EnvParams: only the value channel and move_values read it
+    env_params: Any = None  # mapping_jax EnvParams: only the value channel, move_values and pose_values read it
     local_radius: int | None = None  # egocentric views: `local_cells` beside the torso's conv features
     move_values: bool = False  # mapping env: `move_values` beside them too
+    pose_radius: int | None = None  # mapping env: `pose_values` at every pose within this many moves, too
 
     @nn.compact
     def __call__(
@@ -282,9 +284,10 @@ class QNetwork(nn.Module):
     ) -> QNetworkOutput:
         if self.view not in VIEWS:
             raise ValueError(f"view must be one of {', '.join(VIEWS)}, got {self.view!r}")
-        needs_value = self.view == "egocentric_value" or self.move_values
+        needs_value = self.view == "egocentric_value" or self.move_values or self.pose_radius is not None
         if needs_value and self.env_params is None:
-            raise ValueError("view='egocentric_value' (and move_values) needs the env's parameters (QNetwork.env_params)")
+            raise ValueError("view='egocentric_value' (and move_values, pose_radius) needs the env's parameters "
+                             "(QNetwork.env_params)")
         batch, raw = obs.shape[0], obs
         value = value_channel(obs, self.env_params) if needs_value else None
         if self.view == "egocentric":
@@ -296,6 +299,8 @@ class QNetwork(nn.Module):
         skip = []  # features handed to the torso's dense layer directly
         if self.move_values:
             skip.append(move_values(raw, value, self.env_params))
+        if self.pose_radius is not None:
+            skip.append(pose_values(raw, value, self.env_params, square_offsets(self.pose_radius)))
         if self.local_radius is not None:
             skip.append(local_cells(obs, self.local_radius))
         skip = jnp.concatenate(skip, axis=-1) if skip else None
@@ -353,4 +358,5 @@ def make_network(config, num_actions: int, env_params: Any = None) -> QNetwork:
         env_params=env_params,
         local_radius=config.local_radius,
         move_values=config.move_values,
+        pose_radius=config.pose_radius,
     )

@@ -100,16 +100,19 @@ def sum_tree_set(tree: Array, slots: Array, leaf_values: Array) -> Array:
     Duplicate slots: the last one in the batch wins. All B paths are
     refreshed level by level, vectorised over the batch: parent = left +
     right, so duplicate parents receive identical values and the scatter is
-    well defined. Cost: log2(L) gathers/scatters of B elements.
+    well defined. Cost: log2(L) gathers/scatters of B elements, in a
+    `fori_loop` (unrolled, each call site compiled 2-3x slower at 1M slots).
     """
     num_leaves = tree.shape[0] // 2
     depth = num_leaves.bit_length() - 1
-    nodes = slots.astype(jnp.int32) + num_leaves
-    tree = tree.at[nodes].set(_last_occurrence_values(slots, leaf_values.astype(tree.dtype)))
-    for _ in range(depth):
-        nodes = nodes // 2
-        tree = tree.at[nodes].set(tree[2 * nodes] + tree[2 * nodes + 1])
-    return tree
+    leaves = slots.astype(jnp.int32) + num_leaves
+    tree = tree.at[leaves].set(_last_occurrence_values(slots, leaf_values.astype(tree.dtype)))
+
+    def refresh(level: Array, tree: Array) -> Array:
+        nodes = leaves >> (level + 1)  # the parents `level + 1` levels above the leaves
+        return tree.at[nodes].set(tree[2 * nodes] + tree[2 * nodes + 1])
+
+    return jax.lax.fori_loop(0, depth, refresh, tree)
 
 
 def sum_tree_build(leaf_values: Array, num_leaves: int) -> Array:

@@ -10,6 +10,7 @@ acting, replay and evaluation are unchanged by the choice (`agents.config.Networ
   grid_egocentric_view  the coverage gridworld's maps re-centred on the agent
   local_cells           the raw cells around the agent, for the torso's dense layer
   move_values           each move's sensing rate (the planner's value map at the pose it leads to)
+  pose_values           the same at any poses around the agent (`square_offsets`)
 """
 
 from __future__ import annotations
@@ -156,18 +157,32 @@ def move_values(obs: Array, value: Array, params) -> Array:
     """(B, X+2, Y+2, 5) observations and their (B, X, Y) `value_channel` -> (B, A) float32 sensing rate of each move.
 
     For every planar move a, `agents.planner.value_map` at the pose it leads
-    to, read from the observation alone: the sum over the sonar's rays from
-    that pose of the reward the measured cell still pays (the value channel,
-    unscaled) times the ray's log-ratio logit(c) / log 999, the fraction of
-    the evidence that labels a fresh cell. It is the planner's estimate of
-    the reward per step of sensing from there; moves off the map or into the
-    seafloor get 0 (the legal mask rules them out anyway). Planar action sets
-    only (the attitude stays the identity), as for the planner.
+    to (`pose_values` at the action table's offsets): the planner's estimate
+    of the reward per step of sensing from there.
     """
-    if params.action_set not in ("planar4", "planar8"):  # the rays are cast with the identity attitude
+    return pose_values(obs, value, params, action_table(params)[0][:, :2])
+
+
+def square_offsets(radius: int) -> Array:
+    """((2r+1)^2, 2) int32 (dx, dy) of every pose within `radius` moves (Chebyshev), row by row."""
+    span = jnp.arange(-radius, radius + 1, dtype=jnp.int32)
+    return jnp.stack(jnp.meshgrid(span, span, indexing="ij"), axis=-1).reshape(-1, 2)
+
+
+def pose_values(obs: Array, value: Array, params, offsets: Array) -> Array:
+    """(B, X+2, Y+2, 5) observations, their (B, X, Y) `value_channel` and (P, 2) offsets -> (B, P) sensing rates.
+
+    At each pose agent + offset (same altitude), `agents.planner.value_map`,
+    read from the observation alone: the sum over the sonar's rays from that
+    pose of the reward the measured cell still pays (the value channel,
+    unscaled) times the ray's log-ratio logit(c) / log 999, the fraction of
+    the evidence that labels a fresh cell. Poses off the map or inside the
+    seafloor get 0. Planar action sets only (the rays are cast with the
+    identity attitude), as for the planner.
+    """
+    if params.action_set not in ("planar4", "planar8"):
         raise ValueError(f"move_values needs a planar action set (planar4, planar8), got {params.action_set!r}")
     size_x, size_y, levels = params.grid_shape
-    moves = action_table(params)[0][:, :2]
     scale = 1.0 / params.litter_divisor + 1.0 / params.entropy_divisor
 
     def one(o: Array, value: Array) -> Array:
@@ -176,8 +191,8 @@ def move_values(obs: Array, value: Array, params) -> Array:
         x, y = agent_cell(o)
         z = jnp.round((o[x + 1, y + 1, 3] + 1.0) * (levels - 1) / 2.0).astype(jnp.int32)
 
-        def rate(move: Array) -> Array:
-            tx, ty = x + move[0], y + move[1]
+        def rate(offset: Array) -> Array:
+            tx, ty = x + offset[0], y + offset[1]
             inside = (tx >= 0) & (tx < size_x) & (ty >= 0) & (ty < size_y)
             tx, ty = jnp.clip(tx, 0, size_x - 1), jnp.clip(ty, 0, size_y - 1)
             hits = cast_rays(heights, jnp.stack([tx, ty, z]), None, params)
@@ -185,6 +200,6 @@ def move_values(obs: Array, value: Array, params) -> Array:
             ratio = jnp.where(hits.measured, hits.log_accuracy_ratio, 0.0)
             return jnp.where(inside & (heights[tx, ty] < z), jnp.sum(paid[cells] * ratio) / params.litter_logodds, 0.0)
 
-        return jax.vmap(rate)(moves)
+        return jax.vmap(rate)(offsets)
 
     return jax.vmap(one)(obs, value)

@@ -80,6 +80,9 @@ VARIANTS: dict[str, Variant] = {
     "value_n5": Variant("cpu_value", ("n_step=5",)),  # 5-step returns: the first moves' targets see more real reward
     "value_local7": Variant("cpu_value", ("local_radius=7",)),  # the 15 x 15 cells around the agent, raw, into the dense layer
     "value_move": Variant("cpu_value", ("move_values=true",)),  # each move's sensing rate (the planner's value map)
+    # cpu_move with one change, on its schedule (the 3 value_move seeds above are the control).
+    "move_atoms101": Variant("cpu_move", ("num_atoms=101",)),  # a C51 support twice as fine (0.4 per atom)
+    "move_pose2": Variant("cpu_move", ("pose_radius=2",)),  # the value map at the 25 poses within 2 moves, too
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)

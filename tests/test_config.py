@@ -124,6 +124,10 @@ def test_each_agent_centred_view_needs_its_env():
     with pytest.raises(ValueError, match="move_values needs an egocentric mapping view, got view='global'"):
         NetworkConfig(move_values=True)
     assert NetworkConfig(view="egocentric", move_values=True).move_values
+    with pytest.raises(ValueError, match="pose_radius must be >= 1 .* got 0 with view='egocentric'"):
+        NetworkConfig(view="egocentric", pose_radius=0)
+    with pytest.raises(ValueError, match="pose_radius must be >= 1 .* got 2 with view='global'"):
+        NetworkConfig(pose_radius=2)
 
 
 def test_inf_only_where_it_means_something_and_ints_become_floats():

@@ -168,11 +168,12 @@ def test_value_channel_closed_form():
     np.testing.assert_allclose(got, planner, rtol=1e-4, atol=1e-6)
 
 
-def test_move_values_are_the_planners_value_map_at_each_move():
+def test_move_and_pose_values_are_the_planners_value_map():
     """After some random moves (beliefs on both sides of the thresholds), each legal move's value read from the
-    observation is `agents.planner.value_map` of the true state at the pose the move leads to; illegal moves get 0."""
+    observation is `agents.planner.value_map` of the true state at the pose the move leads to; illegal moves get 0.
+    The same for `pose_values` at the 25 poses within two moves (0 off the map)."""
     from agents.planner import planner_policy, value_map
-    from agents.views import move_values, value_channel
+    from agents.views import move_values, pose_values, square_offsets, value_channel
     from mapping_jax.dynamics import action_table
     from mapping_jax.env import legal_action_mask, reset, step
     from mapping_jax.types import EnvParams
@@ -190,8 +191,15 @@ def test_move_values_are_the_planners_value_map_at_each_move():
         return jax.lax.scan(one, reset(key, params, bank), jax.random.split(key, 30))[0]
 
     obs, states = jax.jit(jax.vmap(roll))(jax.random.split(jax.random.PRNGKey(8), 4))
-    got = np.asarray(jax.jit(lambda o: move_values(o, value_channel(o, params), params))(obs))
-    assert got.shape == (4, params.n_actions)
+    offsets = square_offsets(2)
+    assert offsets.shape == (25, 2) and np.asarray(offsets)[12].tolist() == [0, 0]
+
+    def features(o):
+        value = value_channel(o, params)
+        return move_values(o, value, params), pose_values(o, value, params, offsets)
+
+    got, around = map(np.asarray, jax.jit(features)(obs))
+    assert got.shape == (4, params.n_actions) and around.shape == (4, 25)
     moves = np.asarray(action_table(params)[0][:, :2])
     for b in range(4):
         state = jax.tree.map(lambda a: a[b], states)
@@ -202,6 +210,11 @@ def test_move_values_are_the_planners_value_map_at_each_move():
         np.testing.assert_allclose(got[b][legal], rates[targets[:, 0] * 32 + targets[:, 1]], rtol=1e-4, atol=1e-6)
         np.testing.assert_array_equal(got[b][~legal], 0.0)
         assert np.ptp(got[b][legal]) > 0  # the moves differ: the test compares something
+        poses = np.asarray(state.position[:2]) + np.asarray(offsets)
+        inside = np.all((poses >= 0) & (poses < 32), axis=1)
+        np.testing.assert_allclose(around[b][inside], rates[poses[inside, 0] * 32 + poses[inside, 1]], rtol=1e-4,
+                                   atol=1e-6)
+        np.testing.assert_array_equal(around[b][~inside], 0.0)
     with pytest.raises(ValueError, match="move_values needs a planar action set"):
         full = EnvParams.large(action_set="full")
         move_values(obs, value_channel(obs, full), full)
