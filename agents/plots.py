@@ -79,7 +79,7 @@ def plot_litter_overlay(curves: Mapping[str, np.ndarray], path: str | Path, tota
     for name, values in curves.items():
         plot_band(ax, values, label=name)
     _litter_axes(ax, total, max(v.shape[1] for v in curves.values()) - 1)
-    ax.legend(loc="upper left", fontsize=8)
+    ax.legend(loc="lower right", fontsize=8)  # the curves rise from the lower left: keep their start in view
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

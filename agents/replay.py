@@ -101,7 +101,7 @@ def sum_tree_set(tree: Array, slots: Array, leaf_values: Array) -> Array:
     refreshed level by level, vectorised over the batch: parent = left +
     right, so duplicate parents receive identical values and the scatter is
     well defined. Cost: log2(L) gathers/scatters of B elements, in a
-    `fori_loop` (unrolled, each call site compiled 2-3x slower at 1M slots).
+    `fori_loop` (unrolled, a call site took 2.5x as long to compile at 512k leaves).
     """
     num_leaves = tree.shape[0] // 2
     depth = num_leaves.bit_length() - 1

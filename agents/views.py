@@ -181,7 +181,8 @@ def pose_values(obs: Array, value: Array, params, offsets: Array) -> Array:
     identity attitude), as for the planner.
     """
     if params.action_set not in ("planar4", "planar8"):
-        raise ValueError(f"move_values needs a planar action set (planar4, planar8), got {params.action_set!r}")
+        raise ValueError("move_values and pose_values need a planar action set (planar4, planar8), "
+                         f"got {params.action_set!r}")
     size_x, size_y, levels = params.grid_shape
     scale = 1.0 / params.litter_divisor + 1.0 / params.entropy_divisor
 

@@ -220,10 +220,10 @@ def test_move_and_pose_values_reach_the_dense_layer_beside_the_local_cells():
     config = get_config("cpu_value", network=dict(local_radius=1, move_values=True, pose_radius=2))
     obs = jnp.zeros((2, 34, 34, 5)).at[..., 3].set(-1.0).at[:, 5, 7, 3].set(0.2)
     net = make_network(config.network, 8, config.env.network_env_params())
-    variables = net.init(jax.random.PRNGKey(1), obs)
+    variables = jax.jit(net.init)(jax.random.PRNGKey(1), obs)  # jitted: the rays of 33 poses, compiled once
     features = 4 * 4 * 64 + 8 + 5 * 5 + 3 * 3 * 5  # conv, moves, poses, local cells
     assert variables["params"]["ShallowTorso_0"]["Dense_0"]["kernel"].shape == (features, 512)
-    assert net.apply(variables, obs).q_values.shape == (2, 8)
+    assert jax.jit(net.apply)(variables, obs).q_values.shape == (2, 8)
     with pytest.raises(ValueError, match="needs the env's parameters"):
         QNetwork(num_actions=8, torso="shallow", view="egocentric", move_values=True).init(jax.random.PRNGKey(1), obs)
     with pytest.raises(ValueError, match="needs the env's parameters"):

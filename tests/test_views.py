@@ -215,6 +215,6 @@ def test_move_and_pose_values_are_the_planners_value_map():
         np.testing.assert_allclose(around[b][inside], rates[poses[inside, 0] * 32 + poses[inside, 1]], rtol=1e-4,
                                    atol=1e-6)
         np.testing.assert_array_equal(around[b][~inside], 0.0)
-    with pytest.raises(ValueError, match="move_values needs a planar action set"):
+    with pytest.raises(ValueError, match="move_values and pose_values need a planar action set"):
         full = EnvParams.large(action_set="full")
         move_values(obs, value_channel(obs, full), full)
