@@ -3,7 +3,7 @@
 Every function here reads a batch of observations (or views made from them,
 and for the mapping env's value features its EnvParams) and nothing else, so
 acting, replay and evaluation are unchanged by the choice (`agents.config.NetworkConfig.view`,
-`local_radius`, `move_values`):
+`local_radius`, `move_values`, `pose_radius`):
 
   egocentric_view       the maps re-centred on the agent, at two scales
   value_channel         the reward each cell still pays under the litter's depth prior
