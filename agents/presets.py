@@ -12,7 +12,9 @@ torso, many parallel envs, larger learning rate, smaller buffer); `cpu_ego`,
 litter's depth prior; `cpu_value_2h`, `cpu_value` on a schedule that fills
 two hours of the 2-core machine for one run alone; `cpu_move`,
 `cpu_move_2h`, the same two with each move's sensing rate beside the
-torso's features (`agents.views.move_values`); `tiny`
+torso's features (`agents.views.move_values`); `cpu_pose`, `cpu_move`
+with that value map at every pose within two moves (`agents.views.pose_values`),
+the learning study's best; `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -94,6 +96,9 @@ PRESETS: dict[str, TrainConfig] = {
     # leads to) at the torso's dense layer; its own 720k and two-hour schedules are cpu_value's and cpu_value_2h's.
     "cpu_move": _with(_CPU_VALUE, network=dict(move_values=True)),
     "cpu_move_2h": _with(_CPU_VALUE_2H, network=dict(move_values=True)),
+    # cpu_move plus the same value map at every pose within two moves (views.pose_values, 25 values; the 8 move
+    # values are among them, kept so that the study's move_pose2 runs are this preset's runs bit for bit).
+    "cpu_pose": _with(_CPU_VALUE, network=dict(move_values=True, pose_radius=2)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

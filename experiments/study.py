@@ -23,7 +23,10 @@ variant the litter found after 25 / 50 / 100 / 200 / 350 / 400 steps as mean
 +- std over seeds, with the env steps, updates and training minutes reached
 (from `metrics.jsonl`, so variants of different speed can be compared at
 equal wall-clock too), then the lawn mower, greedy information gain and the
-planner on the same maps, litter and noise (`OUT/baselines.json`); and
+planner at horizons 2, 3 and 4 on the same maps, litter and noise
+(`OUT/baselines.json`, evaluated once: about 33 CPU-minutes and 10 GB of
+memory, most of it the horizon-4 planner's 4,096 paths per step); where each variant's mean curve is behind each
+baseline's, every step from 25 to 400 (the issue's criterion); and
 `OUT/study.png`: every variant's mean curve with its min-max band over seeds,
 and the baselines' mean curves; the curves behind the plot (litter found at
 steps 0..400, one list per seed) in `OUT/study_curves.json`.
@@ -31,6 +34,9 @@ steps 0..400, one list per seed) in `OUT/study_curves.json`.
 `--ppo RUN ...` adds PPO runs of `experiments.train_ppo` (their own
 evaluation with the same protocol, `RUN/eval/metrics.json`) to the table and
 the plot: one row per network and PPO policy, mean +- std over the runs given.
+`--earlier CURVES` adds the learners of an earlier report's
+`study_curves.json` (rows "(earlier report)"), so a round is compared with
+the last one's finalists after their run directories are gone.
 """
 
 from __future__ import annotations
@@ -83,6 +89,7 @@ VARIANTS: dict[str, Variant] = {
     # cpu_move with one change, on its schedule (the 3 value_move seeds above are the control).
     "move_atoms101": Variant("cpu_move", ("num_atoms=101",)),  # a C51 support twice as fine (0.4 per atom)
     "move_pose2": Variant("cpu_move", ("pose_radius=2",)),  # the value map at the 25 poses within 2 moves, too
+    "move_pose3": Variant("cpu_move", ("pose_radius=3",)),  # ... at the 49 within 3 (the horizon-3 planner's reach)
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
@@ -140,7 +147,7 @@ def train_all(commands: dict[Path, list[str]], jobs: int, is_finished=finished) 
         time.sleep(5)
 
 
-BASELINES = ("lawnmower", "greedy", "planner")
+BASELINES = ("lawnmower", "greedy", "planner", "planner:3", "planner:4")  # the planner at horizons 2, 3, 4
 
 
 def _litter(results) -> dict:
@@ -195,15 +202,37 @@ def baselines(config, names=BASELINES) -> dict:
 
 
 def baseline_curves(out: Path, run: Path) -> dict[str, dict]:
-    """`baselines` on the same maps, litter and noise as `run`'s evaluation, cached in OUT/baselines.json."""
+    """`baselines` on the same maps, litter and noise as `run`'s evaluation, cached in OUT/baselines.json
+    (a baseline the cache lacks is evaluated and added)."""
     cache = out / "baselines.json"
-    if cache.exists():
-        return json.loads(cache.read_text())
-    from agents.runs import load_config
+    records = json.loads(cache.read_text()) if cache.exists() else {}
+    missing = [name for name in BASELINES if name not in records]
+    if missing:
+        from agents.runs import load_config
 
-    records = {name: _litter(results) for name, results in baselines(load_config(run)).items()}
-    cache.write_text(json.dumps(records))
-    return records
+        records |= {name: _litter(results) for name, results in baselines(load_config(run), missing).items()}
+        cache.write_text(json.dumps(records))
+    return {name: records[name] for name in BASELINES}
+
+
+def _spans(steps: np.ndarray) -> str:
+    """'25–48, 52–142' for the sorted steps [25, 26, ..., 48, 52, ...]."""
+    breaks = np.flatnonzero(np.diff(steps) > 1)
+    starts, ends = steps[np.r_[0, breaks + 1]], steps[np.r_[breaks, len(steps) - 1]]
+    return ", ".join(f"{a}" if a == b else f"{a}–{b}" for a, b in zip(starts, ends))
+
+
+def comparison(curve, baseline, first: int = 25) -> str:
+    """Where the mean curve `curve` (T + 1,) is behind `baseline` (T + 1,) at the steps first..T.
+
+    'ahead at every step 25–400 (by ≥ 1.2)' or 'behind at 25–48, 52–142 (by ≤ 1.4, at step 34)'; a tie counts
+    as behind."""
+    steps = np.arange(first, len(curve))
+    gap = np.asarray(curve, np.float64)[first:] - np.asarray(baseline, np.float64)[first:]
+    if np.all(gap > 0):
+        return f"ahead at every step {first}–{steps[-1]} (by ≥ {gap.min():.1f})"
+    worst = int(np.argmin(gap))
+    return f"behind at {_spans(steps[gap <= 0])} (by ≤ {abs(gap[worst]):.1f}, at step {steps[worst]})"
 
 
 def ppo_runs(paths: list[Path]) -> dict[str, dict]:
@@ -224,8 +253,16 @@ def _mean_std(values) -> str:
     return f"{np.mean(values):.1f} ± {np.std(values):.1f}"
 
 
-def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = ()) -> str:
-    """Markdown table, one row per variant and PPO group: mean +- std over its finished seeds / runs."""
+def earlier_curves(path: Path) -> dict[str, np.ndarray]:
+    """The learners' curves of an earlier report's study_curves.json (its baselines are left out: they are
+    evaluated again here)."""
+    return {name: np.array(c) for name, c in json.loads(path.read_text()).items() if name not in BASELINES}
+
+
+def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (),
+           earlier: dict[str, np.ndarray] | None = None) -> str:
+    """Markdown table, one row per variant, PPO group and earlier learner curve (`earlier_curves`, whose runs
+    need not be here): mean +- std over its finished seeds / runs."""
     header = ("| variant | overrides | seeds | " + " | ".join(f"@{t}" for t in STEPS)
               + " | env steps | updates | train min |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
@@ -246,6 +283,11 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
         lines.append(f"| {name} | (experiments.train_ppo) | {len(group['curves'])} | "
                      + " | ".join(_mean_std(group["curves"][:, t]) for t in STEPS)
                      + f" | {np.mean(group['env_steps']):.0f} | – | {np.mean(group['minutes']):.0f} |")
+    for name, values in (earlier or {}).items():
+        if name not in curves:
+            curves[name] = values
+            lines.append(f"| {name} | (earlier report) | {len(values)} | "
+                         + " | ".join(_mean_std(values[:, t]) for t in STEPS) + " | – | – | – |")
     if first_run is not None:
         for name, record in baseline_curves(out, first_run).items():
             lines.append(f"| (baseline) {name} | – | – | " + " | ".join(f"{record['litter'][str(t)]:.1f}" for t in STEPS)
@@ -257,9 +299,22 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
 
         plot_litter_overlay(curves, out / "study.png")
         (out / "study_curves.json").write_text(json.dumps({name: c.round(3).tolist() for name, c in curves.items()}))
-    text = "\n".join(lines) + "\n\n" + validation_table(out, variants, seeds)
+    text = "\n".join(lines) + "\n\n" + baseline_table(curves) + validation_table(out, variants, seeds)
     (out / "study.md").write_text(text)
     return text
+
+
+def baseline_table(curves: dict[str, np.ndarray]) -> str:
+    """Each learner's mean curve against each baseline's at every step from 25 (`comparison`)."""
+    learners = [name for name in curves if name not in BASELINES]
+    present = [name for name in BASELINES if name in curves]
+    if not learners or not present:
+        return ""
+    lines = ["| mean curve | " + " | ".join(present) + " |", "|" + "---|" * (len(present) + 1)]
+    for name in learners:
+        mean = curves[name].mean(axis=0)
+        lines.append(f"| {name} | " + " | ".join(comparison(mean, curves[b][0]) for b in present) + " |")
+    return "Against the baselines, every step from 25 to 400:\n\n" + "\n".join(lines) + "\n\n"
 
 
 def validation_table(out: Path, variants: list[str], seeds: list[int]) -> str:
@@ -292,16 +347,21 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--report", action="store_true", help="only evaluate finished runs and print the table")
     parser.add_argument("--ppo", nargs="+", type=Path, default=[], metavar="RUN",
                         help="experiments.train_ppo run directories to add to the table and the plot")
+    parser.add_argument("--earlier", type=Path, metavar="CURVES",
+                        help="an earlier report's study_curves.json: its learners' curves join the table and the plot")
     args = parser.parse_args(argv)
     if args.jobs < 1:
         exit_with_error(f"--jobs must be >= 1, got {args.jobs}")
     missing = [str(path) for path in args.ppo if not (path / "summary.json").exists()]
     if missing:
         exit_with_error(f"--ppo: not a finished experiments.train_ppo run (no summary.json): {', '.join(missing)}")
+    if args.earlier is not None and not args.earlier.is_file():
+        exit_with_error(f"--earlier: no such file: {args.earlier}")
     out = Path(args.out)
     if not args.report:
         train_all({run_dir(out, v, s): train_command(out, v, s) for v in args.variants for s in args.seeds}, args.jobs)
-    print(report(out, args.variants, args.seeds, args.ppo), end="")
+    earlier = earlier_curves(args.earlier) if args.earlier is not None else None
+    print(report(out, args.variants, args.seeds, args.ppo, earlier), end="")
 
 
 if __name__ == "__main__":

@@ -207,3 +207,13 @@ def test_cpu_move_presets_are_cpu_value_with_move_values():
         a, b = get_config(move), get_config(value)
         assert a.network.move_values and not b.network.move_values
         assert dataclasses.replace(a, name=b.name, network=dataclasses.replace(a.network, move_values=False)) == b
+
+
+def test_cpu_pose_is_the_study_variant_move_pose2():
+    """`experiments.train --config cpu_pose` trains the study's move_pose2 runs: the same config but for its name."""
+    from experiments.study import VARIANTS
+
+    preset, sets = VARIANTS["move_pose2"]
+    variant, pose = apply_overrides(get_config(preset), sets), get_config("cpu_pose")
+    assert pose.network.pose_radius == 2 and pose.network.move_values
+    assert dataclasses.replace(variant, name="cpu_pose") == pose

@@ -223,20 +223,22 @@ def test_staggered_starts_truncate_the_first_episodes_at_different_times(trained
 
 
 def test_gridworld_coverage_is_learned_within_seconds(trained):
-    """Greedy Q (legal actions only) after 40 chunks of the base config (3.2k env steps, 793 updates, the
-    `trained` programs: nothing new to compile) covers the small layout better than random moves
-    (seeds 0, 1, 2: 5.7, 5.4 and 5.5 entropy units above random)."""
+    """Greedy Q (legal actions only) after 50 chunks of the base config (4k env steps, 993 updates, the
+    `trained` programs: nothing new to compile) covers the small layout better than random moves: 13.9
+    entropy units against 7.8 in 20 steps (64 episodes; the untrained network's greedy policy: 3.0). After
+    40 chunks the seeds were still apart (seeds 0, 1, 2: 2.8, 5.3 and 4.7 above random on one machine,
+    5.7, 5.4 and 5.5 on another), so the test trains a little longer than that."""
     _, fns = trained
     ts = fns.init(jax.random.PRNGKey(0))
-    for _ in range(40):
+    for _ in range(50):
         ts, _ = fns.chunk(ts)
-    assert int(ts.updates) == 40 * 20 - 7
+    assert int(ts.updates) == 50 * 20 - 7
     env = fns.env
     greedy = lambda key, obs, legal: greedy_legal(fns.greedy_q(ts.variables, obs[None])[0], legal)
     random = lambda key, obs, legal: jax.random.choice(key, 4, p=legal / legal.sum())
     steps = 20  # fewer than the 23 free cells: coverage needs a plan
-    learned = float(rollout_returns(env, greedy, jax.random.key(1), 16, steps).mean())
-    baseline = float(rollout_returns(env, random, jax.random.key(1), 16, steps).mean())
+    learned = float(rollout_returns(env, greedy, jax.random.key(1), 64, steps).mean())
+    baseline = float(rollout_returns(env, random, jax.random.key(1), 64, steps).mean())
     assert learned > baseline + 3.0, (learned, baseline)  # entropy units: cells newly visited x 0.8
 
 

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+from typing import NamedTuple
 
+import numpy as np
 import pytest
 
 from agents.overrides import apply_overrides
@@ -80,6 +82,7 @@ def test_report_means_over_seeds_with_the_baselines_and_a_plot(tmp_path):
     assert "| 720000 | 1000 | 90 |" in text  # mean updates 1000.5 rounds to even
     assert "| (baseline) planner | – | – | 1.0 |" in text and "ego_value" not in text.split("Validation")[0]
     assert (tmp_path / "study.png").stat().st_size > 0 and (tmp_path / "study.md").read_text() == text
+    assert "| cpu_value (2 seeds) | ahead at every step 25–400 (by ≥ 2.5) |" in text  # mean 50 t / 400 vs 10 t / 400
     saved = json.loads((tmp_path / "study_curves.json").read_text())
     assert saved["cpu_value (2 seeds)"][1][400] == 60.0 and len(saved["planner"]) == 1
 
@@ -106,3 +109,60 @@ def test_ppo_runs_that_did_not_finish_are_refused_before_anything_runs(tmp_path,
         study.main(["--out", str(tmp_path / "study"), "--variants", "cpu_value", "--ppo", str(tmp_path / "nope")])
     assert "--ppo: not a finished experiments.train_ppo run (no summary.json)" in capsys.readouterr().err
     assert not (tmp_path / "study").exists()
+
+
+def test_comparison_names_the_steps_behind_and_the_largest_gap():
+    """A learner curve against a baseline: ties count as behind, spans are inclusive, the worst step is named."""
+    baseline = np.arange(401, dtype=float)
+    learner = baseline + 1.0
+    learner[30:41] = baseline[30:41] - 2.0  # behind at 30..40
+    learner[40] = baseline[40] - 3.5  # the worst, at 40
+    learner[100] = baseline[100]  # a tie
+    assert study.comparison(learner, baseline) == "behind at 30–40, 100 (by ≤ 3.5, at step 40)"
+    assert study.comparison(baseline + 0.25, baseline) == "ahead at every step 25–400 (by ≥ 0.2)"
+    learner[:25] = -10.0  # before the first step counted: ignored
+    assert study.comparison(learner, baseline, first=41) == "behind at 100 (by ≤ 0.0, at step 100)"
+
+
+def test_baseline_cache_is_topped_up_with_the_baselines_it_lacks(tmp_path, monkeypatch):
+    """An OUT/baselines.json from before planner:3 and planner:4 keeps its rows; only the missing ones are evaluated."""
+    record = lambda value: dict(litter={str(t): value for t in study.STEPS}, curve=[value] * 401)
+    (tmp_path / "baselines.json").write_text(json.dumps({"lawnmower": record(1.0), "greedy": record(2.0)}))
+    asked = []
+
+    class Results(NamedTuple):
+        value: float
+
+        def row(self, t):
+            return dict(mean=self.value)
+
+        @property
+        def litter_found(self):
+            return np.full((3, 401), self.value)
+
+    def fake(config, names):
+        asked.extend(names)
+        return {name: Results(float(i + 3)) for i, name in enumerate(names)}
+
+    monkeypatch.setattr(study, "baselines", fake)
+    monkeypatch.setattr("agents.runs.load_config", lambda run: None)
+    records = study.baseline_curves(tmp_path, tmp_path / "run")
+    assert asked == ["planner", "planner:3", "planner:4"] and list(records) == list(study.BASELINES)
+    assert records["lawnmower"]["litter"]["50"] == 1.0 and records["planner:4"]["curve"][400] == 5.0
+    assert json.loads((tmp_path / "baselines.json").read_text()) == records
+    assert study.baseline_curves(tmp_path, tmp_path / "run") == records and len(asked) == 3  # now from the cache
+
+
+def test_an_earlier_reports_learners_join_the_table_without_their_runs(tmp_path, capsys):
+    """--earlier: the learner curves of an old study_curves.json become rows and plot lines; its baselines do not."""
+    old = tmp_path / "old_curves.json"
+    old.write_text(json.dumps({"value_move (3 seeds)": [[t / 10 for t in range(401)], [t / 5 for t in range(401)]],
+                               "planner": [[0.0] * 401]}))
+    earlier = study.earlier_curves(old)
+    assert list(earlier) == ["value_move (3 seeds)"]
+    text = study.report(tmp_path / "new", [], [0], earlier=earlier)
+    assert "| value_move (3 seeds) | (earlier report) | 2 | 3.8 ± 1.2 | 7.5 ± 2.5 |" in text
+    assert "planner" not in text and (tmp_path / "new" / "study.png").stat().st_size > 0
+    with pytest.raises(SystemExit):
+        study.main(["--out", str(tmp_path / "x"), "--variants", "cpu_value", "--report", "--earlier", str(tmp_path / "no")])
+    assert "--earlier: no such file" in capsys.readouterr().err
