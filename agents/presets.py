@@ -13,8 +13,9 @@ litter's depth prior; `cpu_value_2h`, `cpu_value` on a schedule that fills
 two hours of the 2-core machine for one run alone; `cpu_move`,
 `cpu_move_2h`, the same two with each move's sensing rate beside the
 torso's features (`agents.views.move_values`); `cpu_pose`, `cpu_move`
-with that value map at every pose within two moves (`agents.views.pose_values`),
-the learning study's best; `tiny`
+with that value map at every pose within two moves (`agents.views.pose_values`);
+`cpu_stack`, `cpu_pose` with gamma 0.95 and 150 generated training maps, the
+learning study's best; `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -99,6 +100,11 @@ PRESETS: dict[str, TrainConfig] = {
     # cpu_move plus the same value map at every pose within two moves (views.pose_values, 25 values; the 8 move
     # values are among them, kept so that the study's move_pose2 runs are this preset's runs bit for bit).
     "cpu_pose": _with(_CPU_VALUE, network=dict(move_values=True, pose_radius=2)),
+    # cpu_pose plus the two other single changes that were ahead of their control after 50 steps: a shorter
+    # horizon (gamma 0.95, the study's value_gamma95) and 150 maps of the learned generator beside the 67 real
+    # training maps (value_gan150); the study's pose_stack, the best 3-seed mean so far (results/study.md, round 6).
+    "cpu_stack": _with(_CPU_VALUE, env=dict(generated_maps=150), network=dict(move_values=True, pose_radius=2),
+                       replay=dict(gamma=0.95)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

@@ -217,3 +217,13 @@ def test_cpu_pose_is_the_study_variant_move_pose2():
     variant, pose = apply_overrides(get_config(preset), sets), get_config("cpu_pose")
     assert pose.network.pose_radius == 2 and pose.network.move_values
     assert dataclasses.replace(variant, name="cpu_pose") == pose
+
+
+def test_cpu_stack_is_the_study_variant_pose_stack():
+    """`experiments.train --config cpu_stack` trains the study's pose_stack runs: the same config but for its name."""
+    from experiments.study import VARIANTS
+
+    preset, sets = VARIANTS["pose_stack"]
+    variant, stack = apply_overrides(get_config(preset), sets), get_config("cpu_stack")
+    assert stack.replay.gamma == 0.95 and stack.env.generated_maps == 150 and stack.network.pose_radius == 2
+    assert dataclasses.replace(variant, name="cpu_stack") == stack
