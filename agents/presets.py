@@ -62,6 +62,7 @@ _CPU = TrainConfig(
 
 _CPU_VALUE = _with(_CPU, network=dict(view="egocentric_value"), exploration=dict(decay_steps=360_000, off_step=576_000),
                    schedule=dict(stagger_starts=True, total_env_steps=720_000))
+_CPU_POSE = _with(_CPU_VALUE, network=dict(move_values=True, pose_radius=2))
 _CPU_VALUE_2H = _with(_CPU_VALUE, exploration=dict(decay_steps=960_000, off_step=1_536_000),
                       schedule=dict(total_env_steps=1_920_000))
 
@@ -99,12 +100,11 @@ PRESETS: dict[str, TrainConfig] = {
     "cpu_move_2h": _with(_CPU_VALUE_2H, network=dict(move_values=True)),
     # cpu_move plus the same value map at every pose within two moves (views.pose_values, 25 values; the 8 move
     # values are among them, kept so that the study's move_pose2 runs are this preset's runs bit for bit).
-    "cpu_pose": _with(_CPU_VALUE, network=dict(move_values=True, pose_radius=2)),
+    "cpu_pose": _CPU_POSE,
     # cpu_pose plus the two other single changes that were ahead of their control after 50 steps: a shorter
     # horizon (gamma 0.95, the study's value_gamma95) and 150 maps of the learned generator beside the 67 real
     # training maps (value_gan150); the study's pose_stack, the best 3-seed mean so far (results/study.md, round 6).
-    "cpu_stack": _with(_CPU_VALUE, env=dict(generated_maps=150), network=dict(move_values=True, pose_radius=2),
-                       replay=dict(gamma=0.95)),
+    "cpu_stack": _with(_CPU_POSE, env=dict(generated_maps=150), replay=dict(gamma=0.95)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

@@ -209,21 +209,16 @@ def test_cpu_move_presets_are_cpu_value_with_move_values():
         assert dataclasses.replace(a, name=b.name, network=dataclasses.replace(a.network, move_values=False)) == b
 
 
-def test_cpu_pose_is_the_study_variant_move_pose2():
-    """`experiments.train --config cpu_pose` trains the study's move_pose2 runs: the same config but for its name."""
+@pytest.mark.parametrize("name, variant", [("cpu_pose", "move_pose2"), ("cpu_stack", "pose_stack")])
+def test_study_finalist_presets_are_their_study_variants(name, variant):
+    """`experiments.train --config NAME` trains the study's VARIANT runs: the same config but for its name."""
     from experiments.study import VARIANTS
 
-    preset, sets = VARIANTS["move_pose2"]
-    variant, pose = apply_overrides(get_config(preset), sets), get_config("cpu_pose")
-    assert pose.network.pose_radius == 2 and pose.network.move_values
-    assert dataclasses.replace(variant, name="cpu_pose") == pose
+    preset, sets = VARIANTS[variant]
+    assert dataclasses.replace(apply_overrides(get_config(preset), sets), name=name) == get_config(name)
 
 
-def test_cpu_stack_is_the_study_variant_pose_stack():
-    """`experiments.train --config cpu_stack` trains the study's pose_stack runs: the same config but for its name."""
-    from experiments.study import VARIANTS
-
-    preset, sets = VARIANTS["pose_stack"]
-    variant, stack = apply_overrides(get_config(preset), sets), get_config("cpu_stack")
-    assert stack.replay.gamma == 0.95 and stack.env.generated_maps == 150 and stack.network.pose_radius == 2
-    assert dataclasses.replace(variant, name="cpu_stack") == stack
+def test_cpu_stack_is_cpu_pose_with_gamma_095_and_150_generated_maps():
+    pose, stack = get_config("cpu_pose"), get_config("cpu_stack")
+    assert pose.network.pose_radius == 2 and pose.network.move_values and stack.network == pose.network
+    assert (stack.replay.gamma, stack.env.generated_maps, pose.replay.gamma, pose.env.generated_maps) == (0.95, 150, 0.97, 0)
