@@ -92,6 +92,8 @@ VARIANTS: dict[str, Variant] = {
     "move_pose3": Variant("cpu_move", ("pose_radius=3",)),  # ... at the 49 within 3 (the horizon-3 planner's reach)
     # cpu_pose with the two other changes that were ahead of their control after 50 steps (value_gamma95, value_gan150).
     "pose_stack": Variant("cpu_pose", ("gamma=0.95", "generated_maps=150")),
+    # cpu_stack with one change, on its schedule (the 3 pose_stack seeds are the control).
+    "stack_gamma90": Variant("cpu_stack", ("gamma=0.9",)),  # a horizon as short as the planner's discount (0.9)
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
