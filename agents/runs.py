@@ -74,6 +74,16 @@ def training_maps(config: TrainConfig):
     return mixed_split(config.env.params(), config.env.generated_maps)
 
 
+def validation_maps(config: TrainConfig):
+    """The validation bank of the mapping env, the 40 held-out shipped maps (`training_maps`'s second
+    bank, without generating `env.generated_maps` training maps first); None for the gridworld."""
+    if config.env.kind != "mapping":
+        return None
+    from mapping_jax.maps import shipped_split
+
+    return shipped_split(config.env.params())[1]
+
+
 def load_config(run_dir: Path) -> TrainConfig:
     path = Path(run_dir) / CONFIG_FILE
     if not path.exists():

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> dict[str, np.ndarray]:
     parser.add_argument("run", help="a trained run directory (mapping env)")
     parser.add_argument("--horizon", type=int, default=4, help="the planner's horizon")
     args = parser.parse_args(argv)
-    from agents.runs import GreedyQ, load_run, training_maps
+    from agents.runs import GreedyQ, load_run, validation_maps
 
     try:
         config, network, variables = load_run(args.run)
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> dict[str, np.ndarray]:
         exit_with_error(str(error))
     if config.env.kind != "mapping":
         exit_with_error(f"{args.run} trained on the {config.env.kind} env; first moves need the mapping env")
-    _, bank = training_maps(config)
+    bank = validation_maps(config)
     q = GreedyQ(network)
     result = first_moves(lambda obs: q(variables, obs[None])[0], config.env.eval_params(), bank.heights,
                          args.horizon)

@@ -42,14 +42,14 @@ def readings(params) -> dict[str, Policy]:
 def main() -> None:
     from agents.evaluation import evaluate
     from agents.presets import get_config
-    from agents.runs import training_maps
+    from agents.runs import validation_maps
     from experiments.table1 import PAPER
 
     rows: dict[str, list[str]] = {}
     header = "| lawn mower |"
     for map_name, preset in MAPS:
         config = get_config(preset)  # a blind mower: the rewards do not change what it does
-        _, validation = training_maps(config)
+        validation = validation_maps(config)
         params = config.env.eval_params()
         header += f" {map_name} @50 | {map_name} @{params.max_steps} |"
         for name, policy in readings(params).items():

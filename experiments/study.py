@@ -167,9 +167,9 @@ def run_curve(path: Path) -> dict:
         return json.loads(cache.read_text())
     from agents.evaluation import evaluate
     from agents.policies import with_breaker
-    from agents.runs import load_config, policy_from_run, training_maps
+    from agents.runs import load_config, policy_from_run, validation_maps
 
-    _, validation = training_maps(load_config(path))
+    validation = validation_maps(load_config(path))
     policy, params = policy_from_run(path)
     results = evaluate(with_breaker(policy), params, validation, episodes=40, seed=0)
     metrics = [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()]
@@ -197,10 +197,10 @@ def baselines(config, names=BASELINES) -> dict:
     (README protocol: 40 episodes, seed 0, no oscillation breaker; the default rewards, `baseline_config`)."""
     from agents.evaluation import evaluate
     from agents.policies import builtin_policy
-    from agents.runs import training_maps
+    from agents.runs import validation_maps
 
     config = baseline_config(config)
-    _, validation = training_maps(config)
+    validation = validation_maps(config)
     params = config.env.eval_params()
     return {name: evaluate(builtin_policy(name, params), params, validation, episodes=40, seed=0) for name in names}
 

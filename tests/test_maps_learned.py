@@ -175,6 +175,13 @@ def test_mixed_split_adds_generated_maps_to_train_only():
     assert not mixed_val.augment
     same, _ = mixed_split(params, 0)
     np.testing.assert_array_equal(same.heights, train.heights)
+    # A learner's validation bank (agents.runs.validation_maps) is this one, without generating its training maps.
+    from agents.presets import get_config
+    from agents.runs import validation_maps
+
+    stack = get_config("cpu_stack")  # trains on 150 generated maps beside the real ones
+    np.testing.assert_array_equal(validation_maps(stack).heights, mixed_val.heights)
+    assert not validation_maps(stack).augment and validation_maps(get_config("coverage")) is None
 
 
 # ---------------------------------------------------------------------------

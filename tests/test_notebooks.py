@@ -20,7 +20,7 @@ from agents.checkpoint import save_checkpoint
 from agents.envs import make_env
 from agents.networks import make_network
 from agents.presets import get_config
-from agents.runs import training_maps
+from agents.runs import validation_maps
 from experiments import bench_speed
 from experiments import coverage
 from conftest import coverage_run
@@ -49,7 +49,7 @@ def tiny_runs(root: Path) -> Path:
         for n in (1, 2)))
     (run / "eval.jsonl").write_text(json.dumps(
         {"env_steps": 16000, "after_50": {"mean": 5.0, "std": 1.0}, "end": {"mean": 20.0, "std": 3.0}}) + "\n")
-    env = make_env(config.env, training_maps(config)[0])
+    env = make_env(config.env, validation_maps(config))  # the network's shapes only
     network = make_network(config.network, env.num_actions, config.env.network_env_params())
     variables = network.init(jax.random.PRNGKey(0), jnp.zeros((1,) + env.obs_shape))
     save_checkpoint(run / "policy", dict(variables), {"iteration": 1}, tag=1)
