@@ -102,7 +102,7 @@ def load_run(run_dir) -> tuple[TrainConfig, QNetwork, Variables]:
     """
     run_dir = Path(run_dir)
     config = load_config(run_dir)
-    env = make_env(config.env, maps=_shape_only_maps(config))
+    env = make_env(config.env, maps=shape_only_maps(config))
     network = make_network(config.network, env.num_actions, config.env.network_env_params())
     obs = jnp.zeros((1,) + tuple(env.obs_shape), jnp.float32)
     template = dict(jax.eval_shape(network.init, jax.random.PRNGKey(0), obs))
@@ -113,7 +113,7 @@ def load_run(run_dir) -> tuple[TrainConfig, QNetwork, Variables]:
     return config, network, jax.tree.map(jnp.asarray, variables)
 
 
-def _shape_only_maps(config: TrainConfig):
+def shape_only_maps(config: TrainConfig):
     """A one-map bank of the run's grid (the network's shapes do not depend on the maps)."""
     if config.env.kind != "mapping":
         return None

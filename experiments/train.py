@@ -32,7 +32,7 @@ from agents.overrides import apply_overrides
 from agents.envs import make_env
 from agents.presets import PRESETS, get_config
 from agents.replay import bytes_per_transition
-from agents.runs import CHECKPOINT_DIR, CONFIG_FILE, load_config, train, training_maps
+from agents.runs import CHECKPOINT_DIR, CONFIG_FILE, load_config, shape_only_maps, train
 from mapping_jax.cli import exit_with_error, plain_warnings
 from mapping_jax.parallel import ask_cpu_devices, start_processes
 
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> None:
     elif devices > 1:
         ask_cpu_devices(devices)
     print(config.to_json(), flush=True)
-    env = make_env(config.env, training_maps(config)[0])
+    env = make_env(config.env, shape_only_maps(config))  # the replay's size needs shapes only
     size = bytes_per_transition(config, env)
     print(f"replay: {config.buffer_rows} rows x {config.schedule.num_envs} envs, {size} bytes/transition, "
           f"{size * config.buffer_rows * config.schedule.num_envs / 2**20:.0f} MiB", flush=True)
