@@ -14,8 +14,8 @@ two hours of the 2-core machine for one run alone; `cpu_move`,
 `cpu_move_2h`, the same two with each move's sensing rate beside the
 torso's features (`agents.views.move_values`); `cpu_pose`, `cpu_move`
 with that value map at every pose within two moves (`agents.views.pose_values`);
-`cpu_stack`, `cpu_pose` with gamma 0.95 and 150 generated training maps, the
-learning study's best; `tiny`
+`cpu_stack`, `cpu_pose` with gamma 0.95 and 150 generated training maps;
+`cpu_gamma90`, `cpu_stack` with gamma 0.9, the learning study's best; `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -65,6 +65,7 @@ _CPU_VALUE = _with(_CPU, network=dict(view="egocentric_value"), exploration=dict
 _CPU_POSE = _with(_CPU_VALUE, network=dict(move_values=True, pose_radius=2))
 _CPU_VALUE_2H = _with(_CPU_VALUE, exploration=dict(decay_steps=960_000, off_step=1_536_000),
                       schedule=dict(total_env_steps=1_920_000))
+_CPU_STACK = _with(_CPU_POSE, env=dict(generated_maps=150), replay=dict(gamma=0.95))
 
 PRESETS: dict[str, TrainConfig] = {
     # Section 5.1: DDDQN on the small map, l = 10, h = 100, Adam 1e-7, 800 steps, exploration never off.
@@ -104,7 +105,10 @@ PRESETS: dict[str, TrainConfig] = {
     # cpu_pose plus the two other single changes that were ahead of their control after 50 steps: a shorter
     # horizon (gamma 0.95, the study's value_gamma95) and 150 maps of the learned generator beside the 67 real
     # training maps (value_gan150); the study's pose_stack, the best 3-seed mean so far (results/study.md, round 6).
-    "cpu_stack": _with(_CPU_POSE, env=dict(generated_maps=150), replay=dict(gamma=0.95)),
+    "cpu_stack": _CPU_STACK,
+    # cpu_stack with the planner's own discount, gamma 0.9 (an effective horizon of about 10 moves): the study's
+    # stack_gamma90, the best 3-seed mean so far (results/study.md, round 7).
+    "cpu_gamma90": _with(_CPU_STACK, replay=dict(gamma=0.9)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

@@ -96,6 +96,7 @@ VARIANTS: dict[str, Variant] = {
     "stack_gamma90": Variant("cpu_stack", ("gamma=0.9",)),  # a horizon as short as the planner's discount (0.9)
     # stack_gamma90 with one change, on its schedule (the stack_gamma90 seeds are the control).
     "g90_n2": Variant("cpu_stack", ("gamma=0.9", "n_step=2")),  # 2-step returns (n=5 was behind n=3 in round 4)
+    "g90_pose3": Variant("cpu_stack", ("gamma=0.9", "pose_radius=3")),  # the value map at the 49 poses within 3 moves
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)

@@ -209,7 +209,8 @@ def test_cpu_move_presets_are_cpu_value_with_move_values():
         assert dataclasses.replace(a, name=b.name, network=dataclasses.replace(a.network, move_values=False)) == b
 
 
-@pytest.mark.parametrize("name, variant", [("cpu_pose", "move_pose2"), ("cpu_stack", "pose_stack")])
+@pytest.mark.parametrize("name, variant", [("cpu_pose", "move_pose2"), ("cpu_stack", "pose_stack"),
+                                           ("cpu_gamma90", "stack_gamma90")])
 def test_study_finalist_presets_are_their_study_variants(name, variant):
     """`experiments.train --config NAME` trains the study's VARIANT runs: the same config but for its name."""
     from experiments.study import VARIANTS
