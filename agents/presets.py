@@ -104,7 +104,7 @@ PRESETS: dict[str, TrainConfig] = {
     "cpu_pose": _CPU_POSE,
     # cpu_pose plus the two other single changes that were ahead of their control after 50 steps: a shorter
     # horizon (gamma 0.95, the study's value_gamma95) and 150 maps of the learned generator beside the 67 real
-    # training maps (value_gan150); the study's pose_stack, the best 3-seed mean so far (results/study.md, round 6).
+    # training maps (value_gan150); the study's pose_stack, the best 3-seed mean of round 6 (results/study.md).
     "cpu_stack": _CPU_STACK,
     # cpu_stack with the planner's own discount, gamma 0.9 (an effective horizon of about 10 moves): the study's
     # stack_gamma90, the best 3-seed mean so far (results/study.md, round 7).
