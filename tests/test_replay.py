@@ -292,3 +292,15 @@ def test_bytes_per_transition_counts_the_compact_state():
     assert rp.bytes_per_transition(cfg, counter_env()) == 2 + 1 + 1 + 4 + 3 + 16
     with pytest.raises(ValueError, match="buffer_size"):
         config(rows=2, num_envs=2)
+
+
+def test_the_replay_size_needs_only_the_maps_shape():
+    """experiments.train sizes the replay from `shape_only_maps` (no map generation): the same bytes as the
+    training bank's env."""
+    from agents.envs import make_env
+    from agents.presets import get_config
+    from agents.runs import shape_only_maps, training_maps
+
+    cfg = get_config("tiny")
+    real = rp.bytes_per_transition(cfg, make_env(cfg.env, training_maps(cfg)[0]))
+    assert rp.bytes_per_transition(cfg, make_env(cfg.env, shape_only_maps(cfg))) == real > 100
