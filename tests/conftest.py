@@ -44,8 +44,14 @@ def coverage_run(path, variant: str, seed: int, finished: bool = True):
     (path / "metrics.jsonl").write_text(json.dumps({"env_steps": total if finished else total // 2}) + "\n")
     env = make_env(config.env)
     network = make_network(config.network, env.num_actions)
-    variables = network.init(jax.random.PRNGKey(seed), jnp.zeros((1,) + env.obs_shape))
-    save_checkpoint(path / "policy", dict(variables), {"iteration": 1}, tag=1)
+    save_checkpoint(path / "policy", init_variables(network, env.obs_shape, seed), {"iteration": 1}, tag=1)
+
+
+def init_variables(network, obs_shape: tuple[int, ...], seed: int = 0) -> dict:
+    """An untrained network's variables. Jitted: run eagerly, flax's init compiles each of its
+    hundreds of small ops on its own, several times slower than compiling the whole init once
+    (the values are the same)."""
+    return dict(jax.jit(network.init)(jax.random.PRNGKey(seed), jnp.zeros((1,) + obs_shape)))
 
 
 def pytest_configure(config):

@@ -10,8 +10,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import nbformat
 import pytest
 from nbclient import NotebookClient
@@ -23,7 +21,7 @@ from agents.presets import get_config
 from agents.runs import validation_maps
 from experiments import bench_speed
 from experiments import coverage
-from conftest import coverage_run
+from conftest import coverage_run, init_variables
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
@@ -51,8 +49,7 @@ def tiny_runs(root: Path) -> Path:
         {"env_steps": 16000, "after_50": {"mean": 5.0, "std": 1.0}, "end": {"mean": 20.0, "std": 3.0}}) + "\n")
     env = make_env(config.env, validation_maps(config))  # the network's shapes only
     network = make_network(config.network, env.num_actions, config.env.network_env_params())
-    variables = network.init(jax.random.PRNGKey(0), jnp.zeros((1,) + env.obs_shape))
-    save_checkpoint(run / "policy", dict(variables), {"iteration": 1}, tag=1)
+    save_checkpoint(run / "policy", init_variables(network, env.obs_shape), {"iteration": 1}, tag=1)
     return root
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -41,6 +43,10 @@ def test_every_variant_is_a_valid_config_that_differs_from_its_preset():
     assert study.overrides("ego_stagger") == "cpu preset study schedule view=egocentric stagger_starts=true"
     config = apply_overrides(get_config("cpu_value"), study.VARIANTS["value_gamma99"].sets)
     assert config.replay.gamma == 0.99 and config.schedule == get_config("cpu_value").schedule
+    both = apply_overrides(get_config("cpu_stack"), study.VARIANTS["g90_ne_support"].sets)
+    one = apply_overrides(get_config("cpu_stack"), study.VARIANTS["g90_no_entropy"].sets)
+    assert both == dataclasses.replace(one, network=dataclasses.replace(one.network, v_min=-2.0, v_max=20.0))
+    assert both.env.entropy_divisor == math.inf and both.replay.gamma == 0.9 == get_config("cpu_gamma90").replay.gamma
 
 
 def test_baselines_keep_the_default_rewards_whatever_the_variant():
