@@ -99,7 +99,7 @@ VARIANTS: dict[str, Variant] = {
     "g90_pose3": Variant("cpu_stack", ("gamma=0.9", "pose_radius=3")),  # the value map at the 49 poses within 3 moves
     "g90_support": Variant("cpu_stack", ("gamma=0.9", "v_min=-2", "v_max=20")),  # C51 atoms 0.44 apart, not 0.8 (γ 0.9's returns are small)
     "g90_no_entropy": Variant("cpu_stack", ("gamma=0.9", "entropy_divisor=inf")),  # litter reward only (Figure 15's ablation)
-    # The two changes above together (each was ahead of the control early).
+    # The two changes above together (both had led the control's validation early on).
     "g90_ne_support": Variant("cpu_stack", ("gamma=0.9", "entropy_divisor=inf", "v_min=-2", "v_max=20")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)

@@ -48,8 +48,8 @@ def coverage_run(path, variant: str, seed: int, finished: bool = True):
 
 
 def init_variables(network, obs_shape: tuple[int, ...], seed: int = 0) -> dict:
-    """An untrained network's variables, the same values as `network.init` run eagerly. Jitted: eagerly,
-    flax's init compiles each of its hundreds of small ops on its own; for `cpu_gamma90`'s network that
+    """An untrained network's variables, the same values as `network.init` run eagerly. Jitted, because
+    run eagerly flax's init compiles each of its hundreds of small ops on its own; for `cpu_gamma90`'s network that
     took 47 s against 13 s for the jitted init (one measurement under load; about even for the small
     coverage network, whose second compile the persistent cache then saves)."""
     return dict(jax.jit(network.init)(jax.random.PRNGKey(seed), jnp.zeros((1,) + obs_shape)))
