@@ -36,11 +36,11 @@ def probability(logodds: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * np.asarray(logodds, np.float64)))
 
 
-def plot_band(ax, values: np.ndarray, label: str | None = None, colour: str | None = None) -> None:
+def plot_band(ax, values: np.ndarray, label: str | None = None, colour: str | None = None, ls: str = "-") -> None:
     """Mean line and min-max band of `values` (E, T + 1) against the step 0..T."""
     values = np.asarray(values, np.float64)
     steps = np.arange(values.shape[1])
-    line = ax.plot(steps, values.mean(axis=0), label=label, color=colour, lw=1.6)[0]
+    line = ax.plot(steps, values.mean(axis=0), label=label, color=colour, lw=1.6, ls=ls)[0]
     ax.fill_between(steps, values.min(axis=0), values.max(axis=0), color=line.get_color(), alpha=0.2, lw=0)
 
 
@@ -76,8 +76,8 @@ def plot_litter_panels(curves: Mapping[str, np.ndarray], path: str | Path, total
 def plot_litter_overlay(curves: Mapping[str, np.ndarray], path: str | Path, total: int | None = 63) -> Path:
     """Several agents' mean litter found and min-max bands in one axes."""
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    for name, values in curves.items():
-        plot_band(ax, values, label=name)
+    for i, (name, values) in enumerate(curves.items()):  # the colour cycle has 10 colours: then a new line style
+        plot_band(ax, values, label=name, ls=("-", "--", ":")[i // 10 % 3])
     _litter_axes(ax, total, max(v.shape[1] for v in curves.values()) - 1)
     ax.legend(loc="lower right", fontsize=8)  # the curves rise from the lower left: keep their start in view
     fig.tight_layout()

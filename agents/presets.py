@@ -15,7 +15,8 @@ two hours of the 2-core machine for one run alone; `cpu_move`,
 torso's features (`agents.views.move_values`); `cpu_pose`, `cpu_move`
 with that value map at every pose within two moves (`agents.views.pose_values`);
 `cpu_stack`, `cpu_pose` with gamma 0.95 and 150 generated training maps;
-`cpu_gamma90`, `cpu_stack` with gamma 0.9, the learning study's best; `tiny`
+`cpu_gamma90`, `cpu_stack` with gamma 0.9; `cpu_no_entropy`, `cpu_gamma90` rewarded
+for litter only (no entropy term), the learning study's best; `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -107,8 +108,11 @@ PRESETS: dict[str, TrainConfig] = {
     # training maps (value_gan150); the study's pose_stack, the best 3-seed mean of round 6 (results/study.md).
     "cpu_stack": _CPU_STACK,
     # cpu_stack with the planner's own discount, gamma 0.9 (an effective horizon of about 10 moves): the study's
-    # stack_gamma90, the best 3-seed mean so far (results/study.md, round 7).
+    # stack_gamma90, the best 3-seed mean of round 7 (results/study.md).
     "cpu_gamma90": _with(_CPU_STACK, replay=dict(gamma=0.9)),
+    # cpu_gamma90 rewarded for the litter it finds only (entropy_divisor=inf: the paper's h -> infinity,
+    # Figure 15's ablation): the study's g90_no_entropy, the best 3-seed mean so far (results/study.md, round 9).
+    "cpu_no_entropy": _with(_CPU_STACK, env=dict(entropy_divisor=math.inf), replay=dict(gamma=0.9)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

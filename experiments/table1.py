@@ -53,7 +53,7 @@ ROWS = (
     Row("large", "Deep Rainbow l=1 h=100", "rainbow_large_h100"),
     Row("large", "Shallow Rainbow l=1 h=100", "rainbow_large_shallow"),
     Row("large", "Deep Rainbow l=1 h=25 collision-free", "rainbow_large_collision_free"),
-    Row("large", "ours: cpu_gamma90", "cpu_gamma90"),  # not in PAPER: trained on its own schedule
+    Row("large", "ours: cpu_no_entropy", "cpu_no_entropy"),  # not in PAPER: trained on its own schedule
 )
 
 # The paper's Table 1: litter after 50 steps and at the end of the episode (of 63).
