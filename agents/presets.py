@@ -67,6 +67,7 @@ _CPU_POSE = _with(_CPU_VALUE, network=dict(move_values=True, pose_radius=2))
 _CPU_VALUE_2H = _with(_CPU_VALUE, exploration=dict(decay_steps=960_000, off_step=1_536_000),
                       schedule=dict(total_env_steps=1_920_000))
 _CPU_STACK = _with(_CPU_POSE, env=dict(generated_maps=150), replay=dict(gamma=0.95))
+_CPU_GAMMA90 = _with(_CPU_STACK, replay=dict(gamma=0.9))
 
 PRESETS: dict[str, TrainConfig] = {
     # Section 5.1: DDDQN on the small map, l = 10, h = 100, Adam 1e-7, 800 steps, exploration never off.
@@ -109,10 +110,10 @@ PRESETS: dict[str, TrainConfig] = {
     "cpu_stack": _CPU_STACK,
     # cpu_stack with the planner's own discount, gamma 0.9 (an effective horizon of about 10 moves): the study's
     # stack_gamma90, the best 3-seed mean of round 7 (results/study.md).
-    "cpu_gamma90": _with(_CPU_STACK, replay=dict(gamma=0.9)),
+    "cpu_gamma90": _CPU_GAMMA90,
     # cpu_gamma90 rewarded for the litter it finds only (entropy_divisor=inf: the paper's h -> infinity,
     # Figure 15's ablation): the study's g90_no_entropy, the best 3-seed mean so far (results/study.md, round 9).
-    "cpu_no_entropy": _with(_CPU_STACK, env=dict(entropy_divisor=math.inf), replay=dict(gamma=0.9)),
+    "cpu_no_entropy": _with(_CPU_GAMMA90, env=dict(entropy_divisor=math.inf)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

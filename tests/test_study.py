@@ -172,3 +172,17 @@ def test_an_earlier_reports_learners_join_the_table_without_their_runs(tmp_path,
     with pytest.raises(SystemExit):
         study.main(["--out", str(tmp_path / "x"), "--variants", "cpu_value", "--report", "--earlier", str(tmp_path / "no")])
     assert "--earlier: no such file" in capsys.readouterr().err
+
+
+def test_overlay_curves_past_the_ten_colours_get_a_new_line_style(tmp_path, monkeypatch):
+    """The 11th curve would repeat the 1st one's colour: it is dashed instead."""
+    from agents import plots
+
+    figures = []
+    monkeypatch.setattr(plots.plt, "close", figures.append)  # keep the figure to read its lines
+    curves = {f"agent {i}": np.full((2, 5), float(i)) for i in range(12)}
+    plots.plot_litter_overlay(curves, tmp_path / "overlay.png")
+    lines = [line for line in figures[0].axes[0].get_lines() if line.get_label().startswith("agent")]
+    styles = [(line.get_color(), line.get_linestyle()) for line in lines]
+    assert [s for _, s in styles] == ["-"] * 10 + ["--"] * 2
+    assert len(set(styles)) == 12  # every curve can be told apart
