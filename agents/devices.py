@@ -83,7 +83,11 @@ class DataParallel:
             return (stacked(out[0]), out[1]) if metrics else stacked(out)
 
         out_specs = (self.specs, WHOLE) if metrics else self.specs
-        return self._jit(run, (self.specs,), out_specs, donate_argnums=0)
+        # The state's shardings pinned to init's: XLA would otherwise return zero-size leaves (the proportional
+        # scheme's empty rank signal) replicated, and the next call would compile the function again.
+        whole = NamedSharding(self.mesh, WHOLE)
+        out_shardings = (self.shardings, whole) if metrics else self.shardings
+        return self._jit(run, (self.specs,), out_specs, donate_argnums=0, out_shardings=out_shardings)
 
     def sample(self, sample: Callable) -> Callable:
         """(key, stacked replay, beta) -> each device's batch_size / D items, one device's after another

@@ -103,6 +103,9 @@ VARIANTS: dict[str, Variant] = {
     "g90_ne_support": Variant("cpu_stack", ("gamma=0.9", "entropy_divisor=inf", "v_min=-2", "v_max=20")),
     # Between the two rewards: no entropy term finds litter sooner, h = 25 more at the end (round 9).
     "g90_h100": Variant("cpu_stack", ("gamma=0.9", "entropy_divisor=100")),  # a quarter of the entropy reward
+    # The paper's claims as one change to the best preset, cpu_no_entropy (round 9; its seeds are the control):
+    "ne_terminal": Variant("cpu_no_entropy", ("collision_free=false",)),  # collisions end the episode (Figure 19)
+    "ne_td_priority": Variant("cpu_no_entropy", ("priority=td",)),  # plain |TD| priorities instead of eq. 31
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)

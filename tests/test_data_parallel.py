@@ -48,6 +48,7 @@ def test_two_devices_act_and_store_like_one(one_and_two):
     for _ in range(5):  # acting only: no updates, the same network
         a, metrics_a = one.act_block(a)
         b, metrics_b = two.act_block(b)
+    assert two.act_block._cache_size() == 1  # compiled once: the state comes back sharded as it went in
     assert_trees_equal(a.env_state, b.env_state)
     assert_trees_equal(a.episode_return, b.episode_return)
     for x, y in zip(jax.tree.leaves(a.replay.rows), jax.tree.leaves(b.replay.rows), strict=True):
@@ -100,6 +101,7 @@ def test_two_device_training_is_reproducible_and_resumes_exactly(one_and_two, tm
     for _ in range(2):
         resumed, _ = two.chunk(resumed)
     assert_trees_equal(straight, resumed)
+    assert two.train_block._cache_size() == 1  # the restored state too is sharded as init leaves it
 
 
 def test_devices_must_divide_the_envs_and_the_batch():

@@ -151,8 +151,9 @@ def test_two_seeds_under_vmap_equal_each_seed_alone(trained):
         alone, _ = fns.chunk(alone)
     leaf = lambda tree: jax.tree.leaves(tree)[0]
     assert not np.array_equal(np.asarray(leaf(states.variables)[0]), np.asarray(leaf(states.variables)[1]))
+    # To rounding (the two programs are compiled apart); a step of Adam moves a parameter by about lr = 1e-3.
     np.testing.assert_allclose(np.asarray(leaf(states.variables)[1]), np.asarray(leaf(alone.variables)),
-                               rtol=1e-4, atol=1e-5)
+                               rtol=1e-4, atol=1e-4)
     same = np.asarray(states.replay.rows.action[1]) == np.asarray(alone.replay.rows.action)
     assert same.mean() > 0.9  # vmapped convolutions may round differently: a rare greedy action can flip
 
