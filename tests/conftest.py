@@ -4,12 +4,36 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
+import sys
 
-# The suite's time is mostly XLA compiling small programs that then run briefly (74% of it, measured): compile
-# them at optimisation level 1, below the default (a third less time to compile, about the same to run). Set before JAX starts,
-# so CLI tests' subprocesses inherit it; an XLA_FLAGS that picks a level itself wins.
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --xla_backend_optimization_level=1".strip()
+
+def fast_compile_flags(flags: tuple[str, ...] = ("--xla_backend_optimization_level=1",
+                                                 "--xla_cpu_use_fusion_emitters=false")) -> None:
+    """Add XLA CPU options that compile faster to XLA_FLAGS, before JAX starts.
+
+    The suite's time is mostly XLA compiling small programs that then run
+    briefly (74% of it, measured). LLVM optimisation level 1 instead of 2 and
+    fusions emitted the older way cut its compile time by more than half
+    (summed over tests, one run each beside a training: 1133 s at XLA's
+    defaults, 751 s at level 1, 497 s with both), at about the same time to
+    run. Subprocesses (CLI
+    tests, xdist workers, notebook kernels) inherit them. A flag already in
+    XLA_FLAGS wins; XLA aborts on flags it does not know, so a JAX started in
+    a subprocess tries them first and they are left out if it fails.
+    """
+    current = os.environ.get("XLA_FLAGS", "")
+    wanted = " ".join(flag for flag in flags if flag.split("=")[0] not in current)
+    if not wanted:
+        return
+    trial = f"{current} {wanted}".strip()
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], capture_output=True,
+                           env={**os.environ, "XLA_FLAGS": trial})
+    if probe.returncode == 0:
+        os.environ["XLA_FLAGS"] = trial
+
+
+fast_compile_flags()
 
 import jax  # noqa: E402
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import jax
 import nbformat
 import pytest
 from nbclient import NotebookClient
@@ -63,6 +64,10 @@ def test_notebook_executes(path, monkeypatch, tmp_path):
     monkeypatch.setenv("MPLBACKEND", "Agg")
     runs = tiny_runs(tmp_path / "runs") if path.name == "paper_figures.ipynb" else tmp_path
     monkeypatch.setenv("MAPPING_JAX_RUNS", str(runs))
+    if jax.config.jax_compilation_cache_dir:  # the kernel shares the suite's compiled programs (conftest)
+        for name in ("jax_compilation_cache_dir", "jax_persistent_cache_min_compile_time_secs",
+                     "jax_persistent_cache_min_entry_size_bytes"):
+            monkeypatch.setenv(name.upper(), str(getattr(jax.config, name)))
     notebook = nbformat.read(path, as_version=4)
     assert all(not cell.get("outputs") for cell in notebook.cells if cell.cell_type == "code"), \
         f"{path.name} is stored with outputs; clear them before committing"
