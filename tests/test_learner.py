@@ -114,6 +114,7 @@ def test_chunk_compiles_once_and_lowers_the_loss(trained):
     assert fns.act_block._cache_size() == 1 and fns.train_block._cache_size() == 1
     assert int(ts.updates) == 6 * 20 - 7 and np.isfinite(losses[-1])  # 7 iterations of 4 envs fill 32 rows
     assert losses[-1] < losses[1], losses
+    assert "spectral" not in ts.variables  # the shallow torso has no spectral norm state
 
 
 def test_resume_is_bitwise_exact(trained, tmp_path):
@@ -158,30 +159,30 @@ def test_two_seeds_under_vmap_equal_each_seed_alone(trained):
     assert same.mean() > 0.9  # vmapped convolutions may round differently: a rare greedy action can flip
 
 
-def test_dddqn_with_terminal_collisions():
-    """DDDQN (expected Q, no noise), collisions terminal with r = -1, uniform replay, Huber loss."""
-    config, fns = small_fns("algorithm=dddqn", "collision_free=false", "priority=uniform", "huber_delta=1.0",
-                            "theta_final=1.0", "off_step=none", "torso=deep")
-    ts = fns.init(jax.random.PRNGKey(0))
-    for _ in range(2):
-        ts, metrics = fns.chunk(ts)
+# DDDQN as the paper trains it on the small map (section 5.1): expected Q, no noise, terminal collisions, rank
+# priorities; here with the deep torso and a re-rank every 4 updates. The scan test's config too.
+DDDQN_RANK = ("algorithm=dddqn", "collision_free=false", "huber_delta=1.0", "theta_final=1.0", "off_step=none",
+              "torso=deep", "scheme=rank", "rank_every=4")
+
+
+@pytest.fixture(scope="module")
+def dddqn():
+    return small_fns(*DDDQN_RANK)
+
+
+def test_dddqn_with_terminal_collisions_and_rank_priorities(dddqn):
+    """Collisions end the episode with r = -1; the rank scheme re-ranks every `rank_every` updates."""
+    config, fns = dddqn
+    ts, _ = fns.chunk(fns.init(jax.random.PRNGKey(0)))
+    ts, metrics = fns.chunk(ts)
     summary = summarize_chunk(metrics, fns.env.episode_metrics)
     assert np.isfinite(summary["loss"]) and summary["updates_in_chunk"] == 20
+    assert int(ts.updates) == 33 and fns.train_block._cache_size() == 1 and fns.rerank._cache_size() == 1
     rows = ts.replay.rows
     terminated = np.asarray(rows.terminated)
     assert terminated.any() and not np.asarray(rows.collision).any()
     np.testing.assert_array_equal(np.asarray(rows.reward)[terminated], -1.0)
     assert "spectral" in ts.variables  # the deep torso's spectral norm state, updated by the loss
-
-
-RANK = ("scheme=rank", "rank_every=4")
-
-
-def test_rank_scheme_reranks_every_rank_every_updates():
-    config, fns = small_fns(*RANK)  # the scan test's config: its loop part is these compiled programs
-    ts, _ = fns.chunk(fns.chunk(fns.init(jax.random.PRNGKey(0)))[0])
-    assert int(ts.updates) == 33 and fns.train_block._cache_size() == 1 and fns.rerank._cache_size() == 1
-    assert "spectral" not in ts.variables  # the shallow torso
     signal = np.asarray(ts.replay.signal)
     leaves = np.asarray(ts.replay.priority).reshape(-1)
     np.testing.assert_array_equal(leaves == 0, signal == -np.inf)  # exactly the unsampleable slots are 0
@@ -191,9 +192,9 @@ def test_rank_scheme_reranks_every_rank_every_updates():
     assert len(np.unique(leaves[leaves > 0])) > 10, "a re-rank gave distinct ranks"
 
 
-def test_a_chunk_as_one_lax_scan_equals_the_host_loop():
+def test_a_chunk_as_one_lax_scan_equals_the_host_loop(dddqn):
     """The accelerator form of a chunk (`make_train(scan=True)`), re-ranks included, run on the CPU."""
-    config, loop = small_fns(*RANK)
+    config, loop = dddqn
     scanned = make_train(config, coverage_env(config.env, SMALL), scan=True)
     ts, _ = loop.chunk(loop.init(jax.random.PRNGKey(0)))  # the first chunk starts before learning: host loop
     copy = lambda tree: jax.tree.map(jnp.copy, tree)

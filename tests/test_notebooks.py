@@ -30,18 +30,21 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 def tiny_runs(root: Path) -> Path:
     """The folders paper_figures.ipynb reads, made small: Table 1 (the lawn mower cached), Figure 5 (one
-    point), the coverage runs, and a mapping run with metric files and an untrained saved policy."""
+    point), the coverage runs, and a mapping run with metric files and an untrained saved policy (of the
+    `tiny` preset's small network, which compiles faster than the best preset's)."""
     (root / "table1").mkdir(parents=True)
     (root / "table1" / "lawnmower.json").write_text(json.dumps(
         {"large": dict(after_50=3.25, end=52.4), "small": dict(after_50=8.2, end=56.6)}))
     (root / "speed").mkdir()
-    row = bench_speed.measure(8, 1, batch=4, steps=5, numpy_steps=3, mesh=bench_speed.env_mesh(None))
+    rays = bench_speed.sweep_params(8, 1).n_rays  # a row as bench_speed.measure writes it (tested on its own)
+    row = dict(size=8, beams=1, rays=rays, jax_batch1=2000.0, jax_batchB=8000.0, numpy=50.0, ratio_batch1=40.0,
+               ratio_batchB=160.0)
     bench_speed.write_tables([row], {"batch": 4}, root / "speed")
     for variant in coverage.VARIANTS:
         coverage_run(coverage.run_dir(root / "coverage", variant, 0), variant, 0)
-    run = root / "final" / "cpu_no_entropy_s0"
+    run = root / "final" / "cpu_no_entropy_s0"  # the notebook's folder name; the tiny preset's network inside
     run.mkdir(parents=True)
-    config = get_config("cpu_no_entropy")
+    config = get_config("tiny")
     (run / "config.json").write_text(config.to_json())
     (run / "metrics.jsonl").write_text("".join(json.dumps(
         {"env_steps": 8000 * n, "litter_found": 10.0 * n, "loss": 1.0 / n, "chunk_seconds": 30.0}) + "\n"

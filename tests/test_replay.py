@@ -146,6 +146,16 @@ def test_proportional_update_uses_alpha_eps_and_max_priority():
     np.testing.assert_allclose(float(replay.max_priority), 3.0, rtol=1e-6)
 
 
+def test_uniform_priorities_are_one_for_every_sampleable_item():
+    fns = rp.make_replay(config(priority="uniform"), counter_env())
+    replay = fill(fns, np.ones((4, 2)), np.zeros((4, 2)), np.zeros((4, 2)))
+    leaves = np.asarray(replay.priority).reshape(-1)
+    assert set(leaves.tolist()) == {0.0, 1.0} and (leaves == 1).sum() == 6  # 3 rows with a next state, 2 envs
+    replay = fns.update(replay, _batch([0, 2, 1], weight=[1, 1, 0]), jnp.array([3.0, 0.0, 9.0]))  # 1: illegal slot
+    np.testing.assert_array_equal(np.asarray(replay.priority).reshape(-1), leaves)  # the signal is ignored
+    assert float(replay.max_priority) == 1.0
+
+
 def test_rank_update_records_the_signal_and_rerank_ranks_it():
     fns = rp.make_replay(config(scheme="rank", alpha=1.0), counter_env())
     replay = fill(fns, np.ones((4, 2)), np.zeros((4, 2)), np.zeros((4, 2)))
