@@ -106,6 +106,11 @@ VARIANTS: dict[str, Variant] = {
     # The paper's claims as one change to the best preset, cpu_no_entropy (round 9; its seeds are the control):
     "ne_terminal": Variant("cpu_no_entropy", ("collision_free=false",)),  # collisions end the episode (Figure 19)
     "ne_td_priority": Variant("cpu_no_entropy", ("priority=td",)),  # plain |TD| priorities instead of eq. 31
+    "ne_linear_eps": Variant("cpu_no_entropy", ("exploration.mode=linear",)),  # linear epsilon instead of eq. 30
+    # The deep residual torso (Figure 18) at the control's wall-clock: 1.7x slower per env step here, so 432k env
+    # steps, exploration scaled with them (decay over half the run, off from 80% of it, as in the control).
+    "ne_deep": Variant("cpu_no_entropy", ("torso=deep", "total_env_steps=432000", "decay_steps=216000",
+                                          "off_step=345600")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)

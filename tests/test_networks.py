@@ -73,10 +73,9 @@ def test_network_noise_key_controls_randomness(rainbow_deep):
 
     plain = QNetwork(num_actions=4, torso="shallow", noisy=False, distributional=False)
     small_obs = _obs(k1, 2, SMALL_OBS)
-    plain_vars = plain.init(k2, small_obs)
-    np.testing.assert_array_equal(
-        plain.apply(plain_vars, small_obs, noise_key=k1).q_values, plain.apply(plain_vars, small_obs).q_values
-    )
+    plain_vars = jax.jit(plain.init)(k2, small_obs)
+    plain_q = jax.jit(lambda key: plain.apply(plain_vars, small_obs, noise_key=key).q_values)
+    np.testing.assert_array_equal(plain_q(k1), plain_q(None))
 
 
 # ---------------------------------------------------------------------------
@@ -101,8 +100,8 @@ def test_dueling_network_output_minus_value_has_zero_mean(rainbow_deep):
 
     expected_q = QNetwork(num_actions=4, torso="shallow", distributional=False, noisy=False)
     small_obs = _obs(jax.random.PRNGKey(8), 2, SMALL_OBS)
-    v = expected_q.init(jax.random.PRNGKey(9), small_obs)
-    out, inter = expected_q.apply(v, small_obs, capture_intermediates=True)
+    v = jax.jit(expected_q.init)(jax.random.PRNGKey(9), small_obs)
+    out, inter = jax.jit(lambda v, o: expected_q.apply(v, o, capture_intermediates=True))(v, small_obs)
     value = inter["intermediates"]["value"]["__call__"][0]  # (B, 1)
     assert out.logits is None and out.q_values.shape == (2, 4)
     np.testing.assert_allclose(np.mean(out.q_values - value, axis=1), 0.0, atol=1e-5)
@@ -198,18 +197,18 @@ def test_local_cells_reach_the_dense_layer_and_off_is_the_plain_network():
     config = get_config("cpu_value", network=dict(local_radius=2))
     obs = jnp.zeros((2, 34, 34, 5)).at[..., 3].set(-1.0).at[:, 5, 7, 3].set(0.2)
     local = make_network(config.network, 8, config.env.network_env_params())
-    variables = local.init(jax.random.PRNGKey(1), obs)
+    variables = jax.jit(local.init)(jax.random.PRNGKey(1), obs)  # jitted: one compile, not one per op
     assert variables["params"]["ShallowTorso_0"]["Dense_0"]["kernel"].shape == (4 * 4 * 64 + 5 * 5 * 5, 512)
     plain = make_network(get_config("cpu_value").network, 8, config.env.network_env_params())
     conv = {k: v for k, v in variables["params"]["ShallowTorso_0"].items() if k.startswith("Conv")}
     assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), conv,
-                                     {k: v for k, v in plain.init(jax.random.PRNGKey(1), obs)["params"]["ShallowTorso_0"].items()
+                                     {k: v for k, v in jax.jit(plain.init)(jax.random.PRNGKey(1), obs)["params"]["ShallowTorso_0"].items()
                                       if k.startswith("Conv")}))
     # one cell beside the agent moves the local net's Q through the skip, even with every conv weight zeroed
     zeroed = jax.tree.map(jnp.zeros_like, variables)
     zeroed["params"]["ShallowTorso_0"]["Dense_0"] = variables["params"]["ShallowTorso_0"]["Dense_0"]
     zeroed["params"]["advantage"] = variables["params"]["advantage"]
-    q = lambda o: local.apply(zeroed, o).q_values
+    q = jax.jit(lambda o: local.apply(zeroed, o).q_values)
     assert not np.allclose(q(obs), q(obs.at[:, 7, 7, 0].set(0.9)))
 
 
@@ -233,9 +232,9 @@ def test_move_and_pose_values_reach_the_dense_layer_beside_the_local_cells():
 def test_egocentric_network_runs_on_observations():
     net = QNetwork(num_actions=8, torso="shallow", view="egocentric", num_atoms=11)
     obs = _obs(jax.random.PRNGKey(0), 2).at[..., 3].set(-1.0).at[:, 5, 7, 3].set(0.2)
-    variables = net.init(jax.random.PRNGKey(1), obs)
+    variables = jax.jit(net.init)(jax.random.PRNGKey(1), obs)
     assert variables["params"]["ShallowTorso_0"]["Conv_0"]["kernel"].shape == (8, 8, 8, 32)
-    assert net.apply(variables, obs).q_values.shape == (2, 8)
+    assert jax.jit(lambda v, o: net.apply(v, o).q_values)(variables, obs).shape == (2, 8)
     with pytest.raises(ValueError, match="view must be one of"):
         QNetwork(num_actions=8, torso="shallow", view="polar").init(jax.random.PRNGKey(1), obs)
     with pytest.raises(ValueError, match="needs the env's parameters"):
@@ -249,7 +248,7 @@ def test_egocentric_value_network_sees_ten_channels():
     config = get_config("cpu_value")
     net = make_network(config.network, 8, config.env.network_env_params())
     obs = jnp.zeros((2, 34, 34, 5)).at[..., 3].set(-1.0).at[:, 5, 7, 3].set(0.2)
-    variables = net.init(jax.random.PRNGKey(1), obs)
+    variables = jax.jit(net.init)(jax.random.PRNGKey(1), obs)
     assert variables["params"]["ShallowTorso_0"]["Conv_0"]["kernel"].shape == (8, 8, 10, 32)
     q = jax.jit(lambda v, o: net.apply(v, o).q_values)(variables, obs)
     assert q.shape == (2, 8) and bool(jnp.all(jnp.isfinite(q)))

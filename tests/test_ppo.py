@@ -60,7 +60,7 @@ def test_actor_policy_only_takes_legal_actions():
     maps = random_bank(PARAMS, n=2)
     actor = Actor(PARAMS.n_actions, "mlp")
     obs = jnp.zeros((1,) + PARAMS.obs_shape)
-    network_params = actor.init(jax.random.key(0), obs, jax.random.key(1))
+    network_params = jax.jit(actor.init)(jax.random.key(0), obs, jax.random.key(1))
     for greedy in (False, True):
         policy = actor_policy(actor, network_params, greedy=greedy)
         results = evaluate(policy, PARAMS, maps, episodes=3, steps=6, start=(0, 0))
@@ -69,7 +69,7 @@ def test_actor_policy_only_takes_legal_actions():
     # Greedy is the argmax of the logits over the legal actions.
     obs0, state = jax.jit(lambda k: reset(k, PARAMS, maps))(jax.random.key(2))
     act = jax.jit(lambda k, o, s: actor_policy(actor, network_params, greedy=True).act(k, o, s, (), PARAMS)[0])
-    logits = actor.apply(network_params, obs0[None], method=Actor.logits)[0]
+    logits = jax.jit(lambda p, o: actor.apply(p, o, method=Actor.logits))(network_params, obs0[None])[0]
     legal = legal_action_mask(state, PARAMS)
     assert int(act(jax.random.key(3), obs0, state)) == int(jnp.argmax(jnp.where(legal, logits, -jnp.inf)))
 

@@ -201,10 +201,12 @@ def test_move_and_pose_values_are_the_planners_value_map():
     got, around = map(np.asarray, jax.jit(features)(obs))
     assert got.shape == (4, params.n_actions) and around.shape == (4, 25)
     moves = np.asarray(action_table(params)[0][:, :2])
+    truth = jax.jit(jax.vmap(lambda s: (value_map(s, planner_policy().init(None, s, params), params),
+                                        legal_action_mask(s, params))))
+    all_rates, all_legal = map(np.asarray, truth(states))
     for b in range(4):
         state = jax.tree.map(lambda a: a[b], states)
-        rates = np.asarray(value_map(state, planner_policy().init(None, state, params), params))
-        legal = np.asarray(legal_action_mask(state, params))
+        rates, legal = all_rates[b], all_legal[b]
         targets = np.asarray(state.position[:2]) + moves[legal]
         assert legal.sum() >= 2 and np.any(np.asarray(state.discovered))  # the belief is no longer uniform
         np.testing.assert_allclose(got[b][legal], rates[targets[:, 0] * 32 + targets[:, 1]], rtol=1e-4, atol=1e-6)
