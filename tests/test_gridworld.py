@@ -93,10 +93,11 @@ def test_mapping_env_compact_state_rebuilds_the_observation(dtype, atol):
     lo, hi = params.height_range
     heights = np.random.default_rng(0).integers(lo, hi + 1, (2,) + params.grid_shape[:2])
     env = mapping_env(config, MapBank(jnp.asarray(heights, jnp.int32)))
-    _, state = env.reset(jax.random.key(0))
+    _, state = jax.jit(env.reset)(jax.random.key(0))
+    step_one = jax.jit(lambda key, state, action: step(key, state, action, params)[1])
     for t in range(3):
-        _, state, *_ = step(jax.random.key(t), state, jnp.int32(t), params)
-    rebuilt, expected = np.asarray(env.expand(env.compact(state))), np.asarray(env.observe(state))
+        state = step_one(jax.random.key(t), state, jnp.int32(t))
+    rebuilt, expected = map(np.asarray, jax.jit(lambda s: (env.expand(env.compact(s)), env.observe(s)))(state))
     np.testing.assert_array_equal(rebuilt[..., [0, 3, 4]], expected[..., [0, 3, 4]])  # heights and pose: exact
     np.testing.assert_allclose(rebuilt[..., 1:3], expected[..., 1:3], atol=atol)  # belief channels: quantised
     assert float(np.abs(expected[..., 1]).max()) > 0.1  # something was measured
