@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -45,6 +46,12 @@ def state_at(heights, xy, params, litter=None):
     return init_state(heights, litter, jnp.array([xy[0], xy[1], params.altitude]), params)
 
 
+@functools.partial(jax.jit, static_argnames="params")
+def gains_of(state, params):
+    """`expected_gains` jitted (run eagerly, every op of the ray casting compiles on its own)."""
+    return expected_gains(state, params)
+
+
 def rollout(policy: Policy, state, params, steps: int, seed: int = 0):
     """Python loop; returns states (steps + 1), actions requested, legal masks before each step."""
     key = jax.random.PRNGKey(seed)
@@ -52,11 +59,13 @@ def rollout(policy: Policy, state, params, steps: int, seed: int = 0):
     carry = policy.init(sub, state, params)
     act = jax.jit(lambda k, o, s, c: policy.act(k, o, s, c, params))
     env_step = jax.jit(lambda k, s, a: step(k, s, a, params))
+    obs_legal = jax.jit(lambda s: (observe(s, params), legal_action_mask(s, params)))
     states, actions, legal = [state], [], []
     for _ in range(steps):
         key, k_act, k_env = jax.random.split(key, 3)
-        action, carry = act(k_act, observe(state, params), state, carry)
-        legal.append(np.asarray(legal_action_mask(state, params)))
+        obs, legal_now = obs_legal(state)
+        action, carry = act(k_act, obs, state, carry)
+        legal.append(np.asarray(legal_now))
         actions.append(int(action))
         _, state, *_ = env_step(k_env, state, action)
         states.append(state)
@@ -200,7 +209,7 @@ def test_greedy_moves_toward_uncertain_cells():
     # Everything with x <= 7 is already certain (no litter); the uncertain part lies at +x.
     belief = jnp.where(jnp.arange(12)[:, None] <= 7, -20.0, 0.0) * jnp.ones((1, 12))
     state = state.replace(belief=belief.astype(jnp.float32))
-    gains = np.asarray(expected_gains(state, params))
+    gains = np.asarray(gains_of(state, params))
     assert np.argmax(gains) == PLUS_X
     assert gains[PLUS_X] > gains[MINUS_X]
     keys = jax.random.split(jax.random.PRNGKey(0), 16)
@@ -217,14 +226,15 @@ def test_greedy_gain_is_the_sum_over_rays_at_the_next_pose():
     state = state_at(heights, (5, 5), params)
     belief = jnp.asarray(np.random.default_rng(0).normal(0, 2, (12, 12)), jnp.float32)
     state = state.replace(belief=belief)
-    gains = np.asarray(expected_gains(state, params))
+    gains = np.asarray(gains_of(state, params))
     legal = np.asarray(legal_action_mask(state, params))
+    rays_after = jax.jit(lambda a: cast_rays(heights, apply_action(state.position, state.rotation, a, params)[0],
+                                             None, params))
     for action in range(params.n_actions):
         if not legal[action]:
             assert gains[action] == -np.inf
             continue
-        position, _ = apply_action(state.position, state.rotation, action, params)
-        hits = cast_rays(heights, position, None, params)
+        hits = rays_after(action)
         total = 0.0
         for r in np.flatnonzero(np.asarray(hits.measured)):
             l = float(belief[tuple(np.asarray(hits.cell[r]))])
@@ -239,7 +249,7 @@ def test_greedy_ties_are_broken_by_the_key():
     state = state_at(heights, (6, 6), params)  # symmetric: +y and -y tie, +x and -x tie
     keys = jax.random.split(jax.random.PRNGKey(1), 64)
     actions = np.asarray(jax.jit(jax.vmap(lambda k: greedy_policy().act(k, None, state, (), params)[0]))(keys))
-    gains = np.asarray(expected_gains(state, params))
+    gains = np.asarray(gains_of(state, params))
     best = np.flatnonzero(gains >= gains.max() - 1e-6)
     assert len(best) >= 2
     assert set(actions.tolist()) == set(best.tolist())
