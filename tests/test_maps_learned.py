@@ -84,7 +84,7 @@ def test_any_preset_grid_and_reset_inside_jit_vmap(preset):
     assert states.heights.shape == (4, n_x, n_y) and obs.shape == (4, n_x + 2, n_y + 2, 5)
     lo, hi = params.height_range
     assert int(states.heights.min()) == lo and int(states.heights.max()) == hi
-    np.testing.assert_array_equal(states.heights[2], reset(keys[2], params, source)[1].heights)
+    np.testing.assert_array_equal(states.heights[2], jax.jit(lambda k: reset(k, params, source))(keys[2])[1].heights)
 
 
 def test_other_levels_and_bad_arguments():
@@ -202,12 +202,13 @@ def test_training_data_are_the_train_split_in_8_orientations():
 
 def test_diff_augment_keeps_shape_and_is_differentiable():
     images = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, 32, 32)), jnp.float32)
-    out = diff_augment(jax.random.key(0), images, 0.125, 0.5)
+    augment = jax.jit(diff_augment, static_argnums=(2, 3))
+    out = augment(jax.random.key(0), images, 0.125, 0.5)
     assert out.shape == images.shape
     assert float(jnp.mean(out == 0.0)) > 0.1  # the cutout and the shifted-in border are zeroed
-    grad = jax.grad(lambda x: diff_augment(jax.random.key(0), x, 0.125, 0.5).sum())(images)
+    grad = jax.jit(jax.grad(lambda x: diff_augment(jax.random.key(0), x, 0.125, 0.5).sum()))(images)
     assert 0 < float(grad.sum()) <= images.size  # each input value moves at most one output cell
-    none = diff_augment(jax.random.key(1), images, 0.0, 0.0)
+    none = augment(jax.random.key(1), images, 0.0, 0.0)
     assert any(np.array_equal(none[0], np.asarray(jnp.rot90(images[0], r))) or
                np.array_equal(none[0], np.asarray(jnp.rot90(images[0], r).T)) for r in range(4))
 
