@@ -259,7 +259,7 @@ def test_observation_layout_and_range(large):
     heights = flat_heights(large, 5).at[3, 4].set(13)
     state = state_at(large, heights, [0, 7, 14])
     state = state.replace(belief=state.belief.at[2, 2].set(5.0))
-    obs = np.asarray(env.observe(state, large))
+    obs = np.asarray(jax.jit(env.observe, static_argnums=1)(state, large))
     assert obs.shape == (34, 34, 5) and obs.dtype == np.float32
     assert obs.min() >= -1.0 and obs.max() <= 1.0
     assert obs[4, 5, 0] == pytest.approx(2 * 13 / 23 - 1) and obs[2, 2, 0] == pytest.approx(2 * 5 / 23 - 1)
@@ -277,7 +277,7 @@ def test_observation_layout_and_range(large):
 def test_step_compiles_once(large):
     counted = chex.assert_max_traces(env.step, n=1)
     stepper = jax.jit(counted, static_argnums=3)
-    _, state = env.reset(jax.random.key(0), large, random_bank(large))
+    _, state = reset(jax.random.key(0), large, random_bank(large))
     for i in range(4):
         _, state, *_ = stepper(jax.random.key(i), state, i % 8, large)
     chex.clear_trace_counter()
@@ -285,7 +285,7 @@ def test_step_compiles_once(large):
 
 def test_jit_equals_no_jit_and_same_key_same_trajectory(large):
     bank = random_bank(large)
-    _, state = env.reset(jax.random.key(4), large, bank)
+    _, state = reset(jax.random.key(4), large, bank)
     with jax.disable_jit():
         eager = env.step(jax.random.key(5), state, 3, large)
     jitted = step(jax.random.key(5), state, 3, large)
@@ -317,7 +317,7 @@ def test_vmap_over_envs_equals_a_python_loop(large):
 def test_scan_rollout_with_auto_reset(large):
     params = dataclasses.replace(large, max_steps=7)
     bank = random_bank(params)
-    _, state = env.reset(jax.random.key(0), params, bank)
+    _, state = reset(jax.random.key(0), params, bank)
 
     def body(state, key):
         key_action, key_step = jax.random.split(key)

@@ -103,8 +103,9 @@ def test_illegal_transitions_are_terminal_and_share_the_stored_state():
     assert float(replay.priority[2, 0, 1]) == float(replay.max_priority) > 0
     assert float(replay.priority[2, 1, 1]) == 0.0  # no collision there
     key = jax.random.key(1)
-    illegal = fns.sample(key, only(replay, (2 * 2 + 0) * 2 + 1), jnp.float32(1.0))
-    legal = fns.sample(key, only(replay, (2 * 2 + 0) * 2), jnp.float32(1.0))
+    sample = jax.jit(fns.sample)
+    illegal = sample(key, only(replay, (2 * 2 + 0) * 2 + 1), jnp.float32(1.0))
+    legal = sample(key, only(replay, (2 * 2 + 0) * 2), jnp.float32(1.0))
     np.testing.assert_array_equal(illegal.action, 2)
     np.testing.assert_array_equal(illegal.ret, -1.0)
     np.testing.assert_array_equal(illegal.discount, 0.0)
