@@ -13,15 +13,16 @@ from mapping_jax.types import EnvParams
 
 def test_the_checks_see_each_kind_of_damage():
     params = EnvParams.large()
-    obs, state = env.reset(jax.random.key(0), params, map_source(params, "real"))
+    obs, state = jax.jit(lambda key: env.reset(key, params, map_source(params, "real")))(jax.random.key(0))
     reward = jnp.float32(0.0)
-    clean = step_problems(obs, state, reward, params)
+    problems = jax.jit(step_problems, static_argnums=3)  # one compile, not one per op and call
+    clean = problems(obs, state, reward, params)
     assert not any(bool(clean[p]) for p in PROBLEMS) and float(clean["entropy_gap"]) < ENTROPY_TOLERANCE
-    assert bool(step_problems(obs, state.replace(belief=state.belief.at[3, 4].set(jnp.nan)), reward, params)["non_finite"])
-    assert bool(step_problems(obs, state, jnp.float32(jnp.inf), params)["non_finite"])
-    assert bool(step_problems(obs.at[0, 0, 2].set(1.5), state, reward, params)["obs_outside_box"])
-    assert bool(step_problems(obs, state.replace(n_discovered=state.n_discovered + 1), reward, params)["count_mismatch"])
-    gap = step_problems(obs, state.replace(entropy_sum=state.entropy_sum - 2.0), reward, params)["entropy_gap"]
+    assert bool(problems(obs, state.replace(belief=state.belief.at[3, 4].set(jnp.nan)), reward, params)["non_finite"])
+    assert bool(problems(obs, state, jnp.float32(jnp.inf), params)["non_finite"])
+    assert bool(problems(obs.at[0, 0, 2].set(1.5), state, reward, params)["obs_outside_box"])
+    assert bool(problems(obs, state.replace(n_discovered=state.n_discovered + 1), reward, params)["count_mismatch"])
+    gap = problems(obs, state.replace(entropy_sum=state.entropy_sum - 2.0), reward, params)["entropy_gap"]
     assert float(gap) == pytest.approx(2.0, abs=ENTROPY_TOLERANCE)
 
 
