@@ -21,10 +21,14 @@ def test_moves_and_gaps_of_a_known_q_function():
     params = dataclasses.replace(EnvParams.small(), start="centre")
     heights = random_bank(params, n=3, seed=2).heights
     result = first_moves(lambda obs: jnp.arange(params.n_actions, dtype=jnp.float32), params, heights, horizon=1)
+    key = jax.random.key(0)
+
+    @jax.jit
+    def legal_at_start(h):
+        return legal_action_mask(init_state(h, place_litter(key, h, params), start_position(key, params), params), params)
+
     for i in range(3):
-        key = jax.random.key(0)
-        state = init_state(heights[i], place_litter(key, heights[i], params), start_position(key, params), params)
-        legal = np.flatnonzero(np.asarray(legal_action_mask(state, params)))
+        legal = np.flatnonzero(np.asarray(legal_at_start(heights[i])))
         assert result["learner"][i] == legal.max() and result["planner"][i] in legal
         assert result["gap"][i] == 1.0 and result["spread"][i] == legal.max() - legal.min()
 
