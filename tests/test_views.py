@@ -155,8 +155,8 @@ def test_value_channel_closed_form():
                      entropy_sum=jnp.float32(0), n_found=jnp.int32(0), n_false=jnp.int32(0),
                      n_labelled=jnp.int32(0), n_discovered=jnp.int32(0),
                      position_history=-jnp.ones((22, 3), jnp.int32), map_id=jnp.int32(0), augmentation=jnp.int32(0))
-    got = np.asarray(value_channel(observe(state, params)[None], params)[0])
-    prior = np.clip(np.asarray(litter_prior(jnp.asarray(heights), params)), 1e-4, 1 - 1e-4)
+    got = np.asarray(jax.jit(lambda s: value_channel(observe(s, params)[None], params)[0])(state))
+    prior = np.clip(np.asarray(jax.jit(lambda h: litter_prior(h, params))(jnp.asarray(heights))), 1e-4, 1 - 1e-4)
     q = 1.0 / (1.0 + (1.0 - prior) / prior * np.exp(-logodds))
     expected = np.where(logodds >= params.litter_logodds, 0.0, q) / params.litter_divisor + np.where(
         np.abs(logodds) >= params.discovered_logodds, 0.0, 1.0) / params.entropy_divisor
@@ -164,7 +164,7 @@ def test_value_channel_closed_form():
     np.testing.assert_allclose(got, expected / scale, rtol=1e-4, atol=1e-6)
     assert got[0, 1] == 0.0 and got[10, 10] < got[5, 10] <= 1.0  # paid out; the valley is worth more
     carry = PlannerCarry(prior_logodds=jnp.log(prior) - jnp.log1p(-prior), cells=None, log_ratio=None)
-    planner = np.asarray(remaining_value(state, carry, params)).reshape(32, 32) / scale
+    planner = np.asarray(jax.jit(lambda s, c: remaining_value(s, c, params))(state, carry)).reshape(32, 32) / scale
     np.testing.assert_allclose(got, planner, rtol=1e-4, atol=1e-6)
 
 
