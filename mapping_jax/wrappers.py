@@ -57,6 +57,7 @@ in subprocesses; JAX is multithreaded, so start them with
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
@@ -122,6 +123,46 @@ def _render_belief(state, params: EnvParams, scale: int = 8) -> np.ndarray:
     return np.kron(image, np.ones((scale, scale, 1), np.uint8))
 
 
+# Jitted once for all instances: envs of the same params (static) and map shapes share one program.
+_reset = jax.jit(functional.reset, static_argnums=1)
+_step = jax.jit(functional.step, static_argnums=3)
+
+
+def _reset_one(key: jax.Array, params: EnvParams, maps: Any):
+    key, sub = jax.random.split(key)
+    obs, state = functional.reset(sub, params, maps)
+    return key, obs, state
+
+
+@functools.partial(jax.jit, static_argnums=1)
+def _vector_reset(keys: jax.Array, params: EnvParams, maps: Any):
+    return jax.vmap(_reset_one, in_axes=(0, None, None))(keys, params, maps)
+
+
+@functools.partial(jax.jit, static_argnums=(5, 6))
+def _vector_step(keys, states, actions, needs_reset, maps, params: EnvParams, same_step: bool):
+    """Each env's step and auto-reset; needs_reset: (N,) bool, the env's episode ended at the previous
+    call (NEXT_STEP only)."""
+
+    def step_one(key, state, action, needs_reset):
+        key, sub = jax.random.split(key)
+        obs, stepped, reward, terminated, truncated, info = functional.step(sub, state, action, params)
+        if same_step:
+            done = terminated | truncated
+            key_after_reset, reset_obs, reset_state = _reset_one(key, params, maps)
+            key = jnp.where(done, key_after_reset, key)
+        else:  # the key `sub` resets instead of stepping, as a single env's reset() would use it
+            done = needs_reset
+            reset_obs, reset_state = functional.reset(sub, params, maps)
+            reward = jnp.where(done, 0.0, reward)
+            terminated, truncated = terminated & ~done, truncated & ~done
+        next_state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, stepped)
+        next_obs = jnp.where(done, reset_obs, obs)
+        return key, next_obs, next_state, reward, terminated, truncated, info, obs
+
+    return jax.vmap(step_one)(keys, states, actions, needs_reset)
+
+
 class UnderwaterMappingEnv(gymnasium.Env):
     """One underwater-mapping env (see the module docstring for options and keys).
 
@@ -145,9 +186,6 @@ class UnderwaterMappingEnv(gymnasium.Env):
         if render_mode not in (None, *self.metadata["render_modes"]):
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
-        params_, maps_ = self.params, self.maps
-        self._reset_fn = jax.jit(lambda key: functional.reset(key, params_, maps_))
-        self._step_fn = jax.jit(lambda key, state, action: functional.step(key, state, action, params_))
         self._key: jax.Array | None = None
         self.state = None
 
@@ -161,15 +199,15 @@ class UnderwaterMappingEnv(gymnasium.Env):
             self._key = jax.random.PRNGKey(seed)
         elif self._key is None:
             self._key = jax.random.PRNGKey(int(self.np_random.integers(0, 2**31 - 1)))
-        obs, self.state = self._reset_fn(self._next_key())
+        obs, self.state = _reset(self._next_key(), self.params, self.maps)
         return np.asarray(obs), {"map_id": int(self.state.map_id), "augmentation": int(self.state.augmentation)}
 
     def step(self, action) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         action = _check_actions(action, self.action_space, ())
-        obs, self.state, reward, terminated, truncated, info = self._step_fn(
-            self._next_key(), self.state, jnp.asarray(action, jnp.int32)
+        obs, self.state, reward, terminated, truncated, info = _step(
+            self._next_key(), self.state, jnp.asarray(action, jnp.int32), self.params
         )
         info = {k: np.asarray(info[k]).item() for k in INFO_KEYS}
         return np.asarray(obs), float(reward), bool(terminated), bool(truncated), info
@@ -208,33 +246,6 @@ class UnderwaterMappingVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = None
-        params_, maps_ = self.params, self.maps
-        same_step = mode == AutoresetMode.SAME_STEP
-
-        def reset_one(key):
-            key, sub = jax.random.split(key)
-            obs, state = functional.reset(sub, params_, maps_)
-            return key, obs, state
-
-        def step_one(key, state, action, needs_reset):
-            """needs_reset: () bool, this env's episode ended at the previous call (NEXT_STEP only)."""
-            key, sub = jax.random.split(key)
-            obs, stepped, reward, terminated, truncated, info = functional.step(sub, state, action, params_)
-            if same_step:
-                done = terminated | truncated
-                key_after_reset, reset_obs, reset_state = reset_one(key)
-                key = jnp.where(done, key_after_reset, key)
-            else:  # the key `sub` resets instead of stepping, as a single env's reset() would use it
-                done = needs_reset
-                reset_obs, reset_state = functional.reset(sub, params_, maps_)
-                reward = jnp.where(done, 0.0, reward)
-                terminated, truncated = terminated & ~done, truncated & ~done
-            next_state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, stepped)
-            next_obs = jnp.where(done, reset_obs, obs)
-            return key, next_obs, next_state, reward, terminated, truncated, info, obs
-
-        self._reset_fn = jax.jit(jax.vmap(reset_one))
-        self._step_fn = jax.jit(jax.vmap(step_one))
         self._keys: jax.Array | None = None
         self._needs_reset = np.zeros(self.num_envs, bool)
         self.state = None
@@ -253,7 +264,7 @@ class UnderwaterMappingVectorEnv(VectorEnv):
             seeds = None if self._keys is not None else list(self.np_random.integers(0, 2**31 - 1, self.num_envs))
         if seeds is not None:
             self._keys = jnp.stack([jax.random.PRNGKey(int(s)) for s in seeds])
-        self._keys, obs, self.state = self._reset_fn(self._keys)
+        self._keys, obs, self.state = _vector_reset(self._keys, self.params, self.maps)
         self._needs_reset = np.zeros(self.num_envs, bool)
         info = {"map_id": np.asarray(self.state.map_id), "_map_id": np.ones(self.num_envs, bool)}
         return np.asarray(obs), info
@@ -262,8 +273,9 @@ class UnderwaterMappingVectorEnv(VectorEnv):
         if self.state is None:
             raise RuntimeError("call reset() before step()")
         actions = jnp.asarray(_check_actions(actions, self.single_action_space, (self.num_envs,)), jnp.int32)
-        self._keys, obs, self.state, reward, terminated, truncated, step_info, final_obs = self._step_fn(
-            self._keys, self.state, actions, jnp.asarray(self._needs_reset)
+        same_step = self.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
+        self._keys, obs, self.state, reward, terminated, truncated, step_info, final_obs = _vector_step(
+            self._keys, self.state, actions, jnp.asarray(self._needs_reset), self.maps, self.params, same_step
         )
         terminated, truncated = np.asarray(terminated), np.asarray(truncated)
         info: dict[str, Any] = {}
