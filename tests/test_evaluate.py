@@ -35,15 +35,19 @@ def python_loop(policy, params, maps, episodes, steps, seed, start):
     xy = ev.start_xy(start, params)
     act = jax.jit(lambda k, o, s, c: policy.act(k, o, s, c, params))  # jitted one call at a time
     env_step = jax.jit(lambda k, s, a: step(k, s, a, params))
+
+    @jax.jit
+    def first_state(key_litter, key_init, heights, map_id):
+        state = init_state(heights, place_litter(key_litter, heights, params),
+                           jnp.array([xy[0], xy[1], params.altitude]), params, map_id)
+        return state, policy.init(key_init, state, params), observe(state, params)
+
     found = np.zeros((episodes, steps + 1), int)
     positions = np.zeros((episodes, steps + 1, 3), int)
     for i in range(episodes):
         key_litter, key_init, key_rollout = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), i), 3)
-        heights = maps.heights[i % maps.heights.shape[0]]
-        litter = place_litter(key_litter, heights, params)
-        state = init_state(heights, litter, jnp.array([xy[0], xy[1], params.altitude]), params, i % maps.heights.shape[0])
-        carry = policy.init(key_init, state, params)
-        obs = observe(state, params)
+        map_id = i % maps.heights.shape[0]
+        state, carry, obs = first_state(key_litter, key_init, maps.heights[map_id], map_id)
         positions[i, 0] = np.asarray(state.position)
         for t in range(steps):
             key_act, key_env = jax.random.split(jax.random.fold_in(key_rollout, t))
