@@ -37,6 +37,10 @@ the plot: one row per network and PPO policy, mean +- std over the runs given.
 `--earlier CURVES` adds the learners of an earlier report's
 `study_curves.json` (rows "(earlier report)"), so a round is compared with
 the last one's finalists after their run directories are gone.
+`--planners METRICS ...` adds the agents of `experiments.evaluate` records
+(`metrics.json`, the README protocol) as further baselines, named by their
+`--set` overrides, e.g. the planners given the learner's litter-only reward:
+"planner:4 (entropy_divisor=inf)".
 """
 
 from __future__ import annotations
@@ -270,20 +274,35 @@ def ppo_runs(paths: list[Path]) -> dict[str, dict]:
     return {name: {**g, "curves": np.array(g["curves"])} for name, g in groups.items()}
 
 
+def evaluated_agents(paths: list[Path]) -> dict[str, dict]:
+    """{"<agent> (<overrides>)": {litter: {step: mean}, curve}} of `experiments.evaluate` records (metrics.json)."""
+    found = {}
+    for path in paths:
+        record = json.loads(Path(path).read_text())
+        overrides = ", ".join(f"{k}={v}" for k, v in record["config"].get("overrides", {}).items())
+        for agent, result in record["agents"].items():
+            curve = result["curve_mean"]
+            found[f"{agent} ({overrides})" if overrides else agent] = dict(
+                litter={str(t): curve[t] for t in STEPS}, curve=curve)
+    return found
+
+
 def _mean_std(values) -> str:
     return f"{np.mean(values):.1f} ± {np.std(values):.1f}"
 
 
 def earlier_curves(path: Path) -> dict[str, np.ndarray]:
-    """The learners' curves of an earlier report's study_curves.json (its baselines are left out: they are
-    evaluated again here)."""
-    return {name: np.array(c) for name, c in json.loads(path.read_text()).items() if name not in BASELINES}
+    """The learners' curves of an earlier report's study_curves.json (its baselines, `--planners` ones
+    included, are left out: they are evaluated or given again here)."""
+    return {name: np.array(c) for name, c in json.loads(path.read_text()).items()
+            if name.split(" (")[0] not in BASELINES}  # "planner:4 (entropy_divisor=inf)" too
 
 
 def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (),
-           earlier: dict[str, np.ndarray] | None = None) -> str:
+           earlier: dict[str, np.ndarray] | None = None, planners: list[Path] = ()) -> str:
     """Markdown table, one row per variant, PPO group and earlier learner curve (`earlier_curves`, whose runs
-    need not be here): mean +- std over its finished seeds / runs."""
+    need not be here): mean +- std over its finished seeds / runs; then the baselines (BASELINES and the
+    agents of the `planners` records, `evaluated_agents`)."""
     header = ("| variant | overrides | seeds | " + " | ".join(f"@{t}" for t in STEPS)
               + " | env steps | updates | train min |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
@@ -309,26 +328,28 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
             curves[name] = values
             lines.append(f"| {name} | (earlier report) | {len(values)} | "
                          + " | ".join(_mean_std(values[:, t]) for t in STEPS) + " | – | – | – |")
-    if first_run is not None:
-        for name, record in baseline_curves(out, first_run).items():
-            lines.append(f"| (baseline) {name} | – | – | " + " | ".join(f"{record['litter'][str(t)]:.1f}" for t in STEPS)
-                         + " | – | – | – |")
-            curves[name] = np.array([record["curve"]])
+    references = (baseline_curves(out, first_run) if first_run is not None else {}) | evaluated_agents(list(planners))
+    for name, record in references.items():
+        lines.append(f"| (baseline) {name} | – | – | " + " | ".join(f"{record['litter'][str(t)]:.1f}" for t in STEPS)
+                     + " | – | – | – |")
+        curves[name] = np.array([record["curve"]])
     out.mkdir(parents=True, exist_ok=True)
     if curves:
         from agents.plots import plot_litter_overlay
 
         plot_litter_overlay(curves, out / "study.png")
         (out / "study_curves.json").write_text(json.dumps({name: c.round(3).tolist() for name, c in curves.items()}))
-    text = "\n".join(lines) + "\n\n" + baseline_table(curves) + validation_table(out, variants, seeds)
+    text = ("\n".join(lines) + "\n\n" + baseline_table(curves, list(references))
+            + validation_table(out, variants, seeds))
     (out / "study.md").write_text(text)
     return text
 
 
-def baseline_table(curves: dict[str, np.ndarray]) -> str:
-    """Each learner's mean curve against each baseline's at every step from 25 (`comparison`)."""
-    learners = [name for name in curves if name not in BASELINES]
-    present = [name for name in BASELINES if name in curves]
+def baseline_table(curves: dict[str, np.ndarray], baselines: list[str]) -> str:
+    """Each learner's mean curve against each baseline's (`baselines`, names in `curves`) at every step from 25
+    (`comparison`)."""
+    learners = [name for name in curves if name not in baselines]
+    present = [name for name in baselines if name in curves]
     if not learners or not present:
         return ""
     lines = ["| mean curve | " + " | ".join(present) + " |", "|" + "---|" * (len(present) + 1)]
@@ -368,6 +389,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--report", action="store_true", help="only evaluate finished runs and print the table")
     parser.add_argument("--ppo", nargs="+", type=Path, default=[], metavar="RUN",
                         help="experiments.train_ppo run directories to add to the table and the plot")
+    parser.add_argument("--planners", nargs="+", type=Path, default=[], metavar="METRICS",
+                        help="experiments.evaluate records (metrics.json) whose agents join the baselines")
     parser.add_argument("--earlier", type=Path, metavar="CURVES",
                         help="an earlier report's study_curves.json: its learners' curves join the table and the plot")
     args = parser.parse_args(argv)
@@ -376,13 +399,16 @@ def main(argv: list[str] | None = None) -> None:
     missing = [str(path) for path in args.ppo if not (path / "summary.json").exists()]
     if missing:
         exit_with_error(f"--ppo: not a finished experiments.train_ppo run (no summary.json): {', '.join(missing)}")
+    missing = [str(path) for path in args.planners if not path.is_file()]
+    if missing:
+        exit_with_error(f"--planners: no such file: {', '.join(missing)}")
     if args.earlier is not None and not args.earlier.is_file():
         exit_with_error(f"--earlier: no such file: {args.earlier}")
     out = Path(args.out)
     if not args.report:
         train_all({run_dir(out, v, s): train_command(out, v, s) for v in args.variants for s in args.seeds}, args.jobs)
     earlier = earlier_curves(args.earlier) if args.earlier is not None else None
-    print(report(out, args.variants, args.seeds, args.ppo, earlier), end="")
+    print(report(out, args.variants, args.seeds, args.ppo, earlier, args.planners), end="")
 
 
 if __name__ == "__main__":

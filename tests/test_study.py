@@ -110,6 +110,30 @@ def test_report_adds_ppo_runs_grouped_by_network_and_policy(tmp_path):
     assert (tmp_path / "study.png").stat().st_size > 0
 
 
+def test_report_adds_the_agents_of_evaluate_records_as_baselines(tmp_path):
+    """--planners: each agent of an experiments.evaluate metrics.json is a baseline named by its overrides, with
+    its own column in the ahead/behind table; a later --earlier leaves it out as it leaves out the baselines."""
+    curve = lambda scale: [scale * t / 400 for t in range(401)]
+    path = tmp_path / "cpu_value_s0"
+    path.mkdir()
+    (path / "final_eval.json").write_text("{}")
+    (path / "study_eval.json").write_text(json.dumps(dict(env_steps=1, updates=1, minutes=1.0, curve=curve(40.0),
+                                                          litter={str(t): curve(40.0)[t] for t in study.STEPS})))
+    (tmp_path / "baselines.json").write_text(json.dumps(
+        {name: dict(litter={str(t): 1.0 for t in study.STEPS}, curve=curve(10.0)) for name in study.BASELINES}))
+    metrics = tmp_path / "metrics.json"
+    metrics.write_text(json.dumps(dict(config=dict(overrides={"entropy_divisor": float("inf")}), agents={
+        "planner:4": dict(curve_mean=curve(80.0)), "greedy": dict(curve_mean=curve(20.0))})))
+    text = study.report(tmp_path, ["cpu_value"], [0], planners=[metrics])
+    assert "| (baseline) planner:4 (entropy_divisor=inf) | – | – | 5.0 | 10.0 |" in text
+    table = text.split("Against the baselines")[1]
+    assert "planner:4 (entropy_divisor=inf) |" in table.splitlines()[2]  # a column of its own
+    assert "behind at 25–400 (by ≤ 40.0, at step 400) | ahead at every step 25–400 (by ≥ 1.2) |" in table
+    assert set(study.earlier_curves(tmp_path / "study_curves.json")) == {"cpu_value (1 seeds)"}
+    with pytest.raises(SystemExit):
+        study.main(["--out", str(tmp_path), "--variants", "cpu_value", "--report", "--planners", "nope.json"])
+
+
 def test_ppo_runs_that_did_not_finish_are_refused_before_anything_runs(tmp_path, capsys):
     with pytest.raises(SystemExit):
         study.main(["--out", str(tmp_path / "study"), "--variants", "cpu_value", "--ppo", str(tmp_path / "nope")])
