@@ -134,6 +134,22 @@ def test_envs_reject_maps_out_of_the_height_range(low, high):
         wrappers.UnderwaterMappingEnv(maps=MapBank(jnp.full((1, 12, 12), 5, jnp.int32)), **OPTIONS)
 
 
+def test_envs_of_one_configuration_share_their_compiled_programs(maps):
+    """The wrappers jit reset and step once at module level: a second env of the same params and map shapes
+    (other maps) compiles nothing new."""
+    def run(single, vector):
+        single.reset(seed=0), single.step(1), vector.reset(seed=0), vector.step(np.array([1, 2]))
+        return [f._cache_size() for f in (wrappers._reset, wrappers._step, wrappers._vector_reset,
+                                          wrappers._vector_step)]
+
+    other = MapBank(jnp.asarray(np.random.default_rng(1).integers(3, 14, (4, 10, 10))))
+    first = run(wrappers.UnderwaterMappingEnv(maps=maps, **OPTIONS),
+                wrappers.UnderwaterMappingVectorEnv(num_envs=2, maps=maps, **OPTIONS))
+    assert min(first) >= 1  # the envs ran these programs
+    assert run(wrappers.UnderwaterMappingEnv(maps=other, **OPTIONS),
+               wrappers.UnderwaterMappingVectorEnv(num_envs=2, maps=other, **OPTIONS)) == first
+
+
 def test_vector_env_equals_single_envs_with_next_step_autoreset(maps):
     num_envs, seed = 2, 3
     envs = gymnasium.make_vec(wrappers.ENV_ID, num_envs=num_envs, vectorization_mode="vector_entry_point",
