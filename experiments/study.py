@@ -330,8 +330,8 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
                          + " | ".join(_mean_std(values[:, t]) for t in STEPS) + " | – | – | – |")
     references = (baseline_curves(out, first_run) if first_run is not None else {}) | evaluated_agents(list(planners))
     for name, record in references.items():
-        lines.append(f"| (baseline) {name} | – | – | " + " | ".join(f"{record['litter'][str(t)]:.1f}" for t in STEPS)
-                     + " | – | – | – |")
+        cells = " | ".join(f"{record['litter'][str(t)]:.1f}" for t in STEPS)
+        lines.append(f"| (baseline) {name} | – | – | {cells} | – | – | – |")
         curves[name] = np.array([record["curve"]])
     out.mkdir(parents=True, exist_ok=True)
     if curves:

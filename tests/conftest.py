@@ -17,8 +17,8 @@ def fast_compile_flags(flags: tuple[str, ...] = ("--xla_backend_optimization_lev
     fusions emitted the older way cut its compile time by more than half
     (summed over tests, `python -m experiments.bench_tests`, one run each
     beside a training: 1133 s at XLA's defaults, 751 s at level 1, 497 s
-    with both), at about the same time to run. Subprocesses (CLI tests, xdist workers, notebook kernels) inherit
-    them. A flag already in XLA_FLAGS wins; XLA aborts on flags it does not
+    with both), at about the same time to run. Subprocesses (CLI tests,
+    xdist workers, notebook kernels) inherit them. A flag already in XLA_FLAGS wins; XLA aborts on flags it does not
     know, so a JAX started in a subprocess tries them first, and they are
     left out if it fails.
     """

@@ -21,6 +21,7 @@ step = jax.jit(env.step, static_argnums=3)
 step_with_noise = jax.jit(env.step_with_noise, static_argnums=3)
 reset = jax.jit(env.reset, static_argnums=1)
 legal_mask = jax.jit(env.legal_action_mask, static_argnums=1)
+observe = jax.jit(env.observe, static_argnums=1)
 
 
 def state_at(params, heights, position, litter=None):
@@ -259,7 +260,7 @@ def test_observation_layout_and_range(large):
     heights = flat_heights(large, 5).at[3, 4].set(13)
     state = state_at(large, heights, [0, 7, 14])
     state = state.replace(belief=state.belief.at[2, 2].set(5.0))
-    obs = np.asarray(jax.jit(env.observe, static_argnums=1)(state, large))
+    obs = np.asarray(observe(state, large))
     assert obs.shape == (34, 34, 5) and obs.dtype == np.float32
     assert obs.min() >= -1.0 and obs.max() <= 1.0
     assert obs[4, 5, 0] == pytest.approx(2 * 13 / 23 - 1) and obs[2, 2, 0] == pytest.approx(2 * 5 / 23 - 1)

@@ -25,7 +25,8 @@ def test_moves_and_gaps_of_a_known_q_function():
 
     @jax.jit
     def legal_at_start(h):
-        return legal_action_mask(init_state(h, place_litter(key, h, params), start_position(key, params), params), params)
+        state = init_state(h, place_litter(key, h, params), start_position(key, params), params)
+        return legal_action_mask(state, params)
 
     for i in range(3):
         legal = np.flatnonzero(np.asarray(legal_at_start(heights[i])))

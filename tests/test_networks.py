@@ -200,10 +200,10 @@ def test_local_cells_reach_the_dense_layer_and_off_is_the_plain_network():
     variables = jax.jit(local.init)(jax.random.PRNGKey(1), obs)  # jitted: one compile, not one per op
     assert variables["params"]["ShallowTorso_0"]["Dense_0"]["kernel"].shape == (4 * 4 * 64 + 5 * 5 * 5, 512)
     plain = make_network(get_config("cpu_value").network, 8, config.env.network_env_params())
-    conv = {k: v for k, v in variables["params"]["ShallowTorso_0"].items() if k.startswith("Conv")}
-    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), conv,
-                                     {k: v for k, v in jax.jit(plain.init)(jax.random.PRNGKey(1), obs)["params"]["ShallowTorso_0"].items()
-                                      if k.startswith("Conv")}))
+    convs = lambda params: {k: v for k, v in params["ShallowTorso_0"].items() if k.startswith("Conv")}
+    plain_params = jax.jit(plain.init)(jax.random.PRNGKey(1), obs)["params"]
+    assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), convs(variables["params"]),
+                                     convs(plain_params)))
     # one cell beside the agent moves the local net's Q through the skip, even with every conv weight zeroed
     zeroed = jax.tree.map(jnp.zeros_like, variables)
     zeroed["params"]["ShallowTorso_0"]["Dense_0"] = variables["params"]["ShallowTorso_0"]["Dense_0"]

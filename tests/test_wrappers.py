@@ -138,7 +138,10 @@ def test_envs_of_one_configuration_share_their_compiled_programs(maps):
     """The wrappers jit reset and step once at module level: a second env of the same params and map shapes
     (other maps) compiles nothing new."""
     def run(single, vector):
-        single.reset(seed=0), single.step(1), vector.reset(seed=0), vector.step(np.array([1, 2]))
+        single.reset(seed=0)
+        single.step(1)
+        vector.reset(seed=0)
+        vector.step(np.array([1, 2]))
         return [f._cache_size() for f in (wrappers._reset, wrappers._step, wrappers._vector_reset,
                                           wrappers._vector_step)]
 
