@@ -115,6 +115,10 @@ VARIANTS: dict[str, Variant] = {
     # steps, exploration scaled with them (decay over half the run, off from 80% of it, as in the control).
     "ne_deep": Variant("cpu_no_entropy", ("torso=deep", "total_env_steps=432000", "decay_steps=216000",
                                           "off_step=345600")),
+    # Twice the batch (128 instead of 64) on the control's schedule: the control's validation stops gaining from
+    # 200k env steps on, and more env steps did not help (cpu_value_2h), so spend the two-hour budget on less
+    # gradient noise per update instead (about 1.7x the control's wall-clock).
+    "ne_batch128": Variant("cpu_no_entropy", ("batch_size=128",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
@@ -137,11 +141,25 @@ def run_dir(out: Path, variant: str, seed: int) -> Path:
 
 
 def run_command(path: Path, preset: str, sets) -> list[str]:
-    """The `experiments.train` command of the run in `path`: resumed if it was started, else new from
-    `preset` with the overrides `sets` (shared by every runner in experiments/)."""
+    """The `experiments.train` command of the run in `path`: resumed if it has a checkpoint, else new from
+    `preset` with the overrides `sets` (shared by every runner in experiments/).
+
+    A run that stopped before its first checkpoint has nothing to resume: its
+    folder is moved aside (`<run>.no_checkpoint`, then `.no_checkpoint-2`, ...)
+    and the run starts over.
+    """
+    from agents.checkpoint import checkpoints_newest_first
+    from agents.runs import CHECKPOINT_DIR, CONFIG_FILE
+
     command = [sys.executable, "-m", "experiments.train", "--out", str(path), "--no-progress"]
-    if (path / "config.json").exists():
-        return command + ["--resume"]
+    if (path / CONFIG_FILE).exists():
+        if checkpoints_newest_first(path / CHECKPOINT_DIR):
+            return command + ["--resume"]
+        aside, n = path.with_name(f"{path.name}.no_checkpoint"), 1
+        while aside.exists():
+            n += 1
+            aside = path.with_name(f"{path.name}.no_checkpoint-{n}")
+        path.rename(aside)
     return command + ["--config", preset] + [arg for s in sets for arg in ("--set", s)]
 
 

@@ -76,6 +76,8 @@ def coverage_run(path, variant: str, seed: int, finished: bool = True):
     env = make_env(config.env)
     network = make_network(config.network, env.num_actions)
     save_checkpoint(path / "policy", init_variables(network, env.obs_shape, seed), {"iteration": 1}, tag=1)
+    if not finished:
+        save_checkpoint(path / "checkpoints", {"step": np.zeros(())}, {"iteration": 1}, tag=1)
 
 
 def init_variables(network, obs_shape: tuple[int, ...], seed: int = 0) -> dict:

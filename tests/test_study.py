@@ -10,6 +10,7 @@ from typing import NamedTuple
 import numpy as np
 import pytest
 
+from agents.checkpoint import save_checkpoint
 from agents.overrides import apply_overrides
 from agents.presets import get_config
 from experiments import study
@@ -22,10 +23,22 @@ def test_train_command_starts_then_resumes_each_run(tmp_path):
     assert "seed=1" in sets and "view=egocentric" in sets and "stagger_starts=true" in sets
     config = apply_overrides(get_config("cpu"), sets)  # every override is a valid config field
     assert config.network.view == "egocentric" and config.schedule.total_env_steps == 600_000
-    (tmp_path / "ego_stagger_s1").mkdir()
-    (tmp_path / "ego_stagger_s1" / "config.json").write_text(config.to_json())
+    run = tmp_path / "ego_stagger_s1"
+    run.mkdir()
+    (run / "config.json").write_text(config.to_json())
+    (run / "metrics.jsonl").write_text("{}\n")
+    again = study.train_command(tmp_path, "ego_stagger", 1)  # stopped before its first checkpoint: start over
+    assert again == new and not run.exists()
+    assert (tmp_path / "ego_stagger_s1.no_checkpoint" / "metrics.jsonl").read_text() == "{}\n"  # kept aside
+    run.mkdir()
+    (run / "config.json").write_text(config.to_json())
+    assert study.train_command(tmp_path, "ego_stagger", 1) == new
+    assert (tmp_path / "ego_stagger_s1.no_checkpoint-2" / "config.json").exists()
+    run.mkdir()
+    (run / "config.json").write_text(config.to_json())
+    save_checkpoint(run / "checkpoints", {"x": np.zeros(2)}, {"iteration": 1}, tag=1)
     resumed = study.train_command(tmp_path, "ego_stagger", 1)
-    assert "--resume" in resumed and "--config" not in resumed
+    assert "--resume" in resumed and "--config" not in resumed and run.exists()
 
 
 def test_a_finalist_is_its_preset_on_its_own_schedule(tmp_path):

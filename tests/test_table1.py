@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
+from agents.checkpoint import save_checkpoint
 from agents.overrides import apply_overrides
 from agents.presets import get_config
 from experiments import table1
@@ -38,6 +40,7 @@ def test_a_started_run_resumes(tmp_path):
     path = table1.run_dir(tmp_path, row, 0)
     path.mkdir(parents=True)
     (path / "config.json").write_text("{}")
+    save_checkpoint(path / "checkpoints", {"x": np.zeros(2)}, {"iteration": 1}, tag=1)
     command = table1.train_command(tmp_path, row, 0, env_steps=10_000)
     assert "--resume" in command and "--config" not in command
 
