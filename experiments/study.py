@@ -144,16 +144,17 @@ def run_command(path: Path, preset: str, sets) -> list[str]:
     """The `experiments.train` command of the run in `path`: resumed if it has a checkpoint, else new from
     `preset` with the overrides `sets` (shared by every runner in experiments/).
 
-    A run that stopped before its first checkpoint has nothing to resume: its
-    folder is moved aside (`<run>.no_checkpoint`, then `.no_checkpoint-2`, ...)
-    and the run starts over.
+    A run that stopped before its first checkpoint (no checkpoint, no saved
+    policy) has nothing to resume: its folder is moved aside
+    (`<run>.no_checkpoint`, then `.no_checkpoint-2`, ...) and the run starts
+    over. Finished records without checkpoints (copied from results/) stay.
     """
     from agents.checkpoint import checkpoints_newest_first
-    from agents.runs import CHECKPOINT_DIR, CONFIG_FILE
+    from agents.runs import CHECKPOINT_DIR, CONFIG_FILE, POLICY_DIR
 
     command = [sys.executable, "-m", "experiments.train", "--out", str(path), "--no-progress"]
     if (path / CONFIG_FILE).exists():
-        if checkpoints_newest_first(path / CHECKPOINT_DIR):
+        if checkpoints_newest_first(path / CHECKPOINT_DIR) or (path / POLICY_DIR).exists():
             return command + ["--resume"]
         aside, n = path.with_name(f"{path.name}.no_checkpoint"), 1
         while aside.exists():

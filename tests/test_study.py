@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 from typing import NamedTuple
 
 import numpy as np
@@ -39,6 +40,9 @@ def test_train_command_starts_then_resumes_each_run(tmp_path):
     save_checkpoint(run / "checkpoints", {"x": np.zeros(2)}, {"iteration": 1}, tag=1)
     resumed = study.train_command(tmp_path, "ego_stagger", 1)
     assert "--resume" in resumed and "--config" not in resumed and run.exists()
+    shutil.rmtree(run / "checkpoints")  # a finished run's records copied without its checkpoints: left alone
+    save_checkpoint(run / "policy", {"x": np.zeros(2)}, {"iteration": 1}, tag=1)
+    assert study.train_command(tmp_path, "ego_stagger", 1) == resumed and run.exists()
 
 
 def test_a_finalist_is_its_preset_on_its_own_schedule(tmp_path):
