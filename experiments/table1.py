@@ -8,8 +8,8 @@
 A learned row is its preset (the paper's hyper-parameters, `agents.presets`)
 with the schedule scaled to the budget of `--env-steps` N (`budget_sets`):
 the paper trains 10M steps, decays theta and switches exploration off at 5M
-and starts learning at 50k, so here total N, decay and off at N / 2, learning
-from N / 200; the replay keeps its 1.5M rows unless N is smaller. "ours" is
+(DDDQN: never) and starts learning at 50k, so here total N, decay and off at
+N / 2, learning from N / 200; the replay keeps its 1.5M rows unless N is smaller. "ours" is
 a preset trained on its own schedule (`--env-steps` does not apply). Each
 (row, seed) is one `experiments.train` run in `OUT/<map>/<slug>_s<seed>`:
 finished runs are skipped, interrupted ones resume bit for bit.
@@ -78,17 +78,21 @@ def run_dir(out: Path, row: Row, seed: int) -> Path:
     return out / row.map / f"{re.sub(r'[^a-z0-9]+', '_', row.name.lower()).strip('_')}_s{seed}"
 
 
-def budget_sets(env_steps: int) -> tuple[str, ...]:
-    """The paper's schedule (10M steps, theta and exploration over 5M, learning from 50k) scaled to `env_steps`."""
+def budget_sets(env_steps: int, exploration_off: bool = True) -> tuple[str, ...]:
+    """The paper's schedule (10M steps, theta and exploration over 5M, learning from 50k) scaled to `env_steps`;
+    `exploration_off=False` for a run whose exploration never stops (the paper's DDDQN)."""
     half = env_steps // 2
-    return (f"total_env_steps={env_steps}", f"decay_steps={half}", f"off_step={half}",
+    return (f"total_env_steps={env_steps}", f"decay_steps={half}", *([f"off_step={half}"] if exploration_off else []),
             f"learning_starts={max(1_000, env_steps // 200)}", f"buffer_size={min(1_500_000, env_steps)}")
 
 
 def train_command(out: Path, row: Row, seed: int, env_steps: int) -> list[str]:
     """The `experiments.train` command of one learned run (new or resumed)."""
+    from agents.presets import get_config
+
     paper_row = (row.map, row.name) in PAPER  # the paper's schedule scaled to the budget; ours keeps its own
-    sets = [f"seed={seed}", *row.sets, *(budget_sets(env_steps) if paper_row else ())]
+    exploration_off = get_config(row.preset).exploration.off_step is not None
+    sets = [f"seed={seed}", *row.sets, *(budget_sets(env_steps, exploration_off) if paper_row else ())]
     return run_command(run_dir(out, row, seed), row.preset, sets)
 
 

@@ -25,7 +25,9 @@ def test_every_paper_row_has_the_papers_numbers_and_a_valid_command_on_the_budge
         config = apply_overrides(get_config(command[command.index("--config") + 1]), sets_of(command))
         assert config.seed == 1 and config.env.preset == row.map
         if (row.map, row.name) in table1.PAPER:  # the paper's 10M / 5M / 50k schedule scaled to 400k
-            assert config.schedule.total_env_steps == 400_000 and config.exploration.off_step == 200_000
+            never_off = get_config(row.preset).exploration.off_step is None  # the paper's DDDQN explores on
+            assert config.schedule.total_env_steps == 400_000
+            assert config.exploration.off_step == (None if never_off else 200_000), row
             assert config.exploration.decay_steps == 200_000 and config.schedule.learning_starts == 2_000
             assert config.optimiser == get_config(row.preset).optimiser  # the paper's hyper-parameters
         else:  # ours: the preset's own schedule
