@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.study import run_command, run_dir, train_all
+from experiments.study import exit_if_failed, run_command, run_dir, train_all
 from mapping_jax.cli import exit_with_error
 
 VARIANTS: dict[str, tuple[str, ...]] = {"collision_free": ("collision_free=true",),
@@ -142,11 +142,12 @@ def main(argv: list[str] | None = None) -> str:
     if args.jobs < 1:
         exit_with_error(f"--jobs must be >= 1, got {args.jobs}")
     out = Path(args.out)
-    if not args.report:
-        train_all({run_dir(out, v, s): train_command(out, v, s, tuple(args.set)) for v in VARIANTS for s in args.seeds},
-                  args.jobs, finished)
+    failed = [] if args.report else train_all(
+        {run_dir(out, v, s): train_command(out, v, s, tuple(args.set)) for v in VARIANTS for s in args.seeds},
+        args.jobs, finished)
     text = report(out, args.seeds)
     print(text, end="")
+    exit_if_failed(failed)
     return text
 
 

@@ -174,21 +174,40 @@ def finished(path: Path) -> bool:
     return (path / "final_eval.json").exists()
 
 
-def train_all(commands: dict[Path, list[str]], jobs: int, is_finished=finished) -> None:
+def train_all(commands: dict[Path, list[str]], jobs: int, is_finished=finished, poll_seconds: float = 5.0) -> list[Path]:
     """Run every unfinished run's command ({run directory: command}), `jobs` at a time; logs in `<run>.log`.
 
-    is_finished(run directory) -> bool: by default the run has its final evaluation."""
+    is_finished(run directory) -> bool: by default the run has its final
+    evaluation. A run whose command fails is reported on stderr when it ends
+    (with its log's last line) and the others go on; returns the failed runs.
+    """
     pending = [(path, command) for path, command in commands.items() if not is_finished(path)]
-    running: list[subprocess.Popen] = []
+    running: list[tuple[Path, subprocess.Popen]] = []
+    failed: list[Path] = []
     while pending or running:
-        running = [p for p in running if p.poll() is None]
+        for path, process in running:
+            if process.poll():
+                lines = path.with_suffix(".log").read_text().splitlines() or [""]
+                print(f"error: {path}: training exited with status {process.returncode}: {lines[-1]}",
+                      file=sys.stderr, flush=True)
+                failed.append(path)
+        running = [(path, p) for path, p in running if p.poll() is None]
         while pending and len(running) < jobs:
             path, command = pending.pop(0)
             print(" ".join(command[1:]), flush=True)
             path.parent.mkdir(parents=True, exist_ok=True)
             with open(path.with_suffix(".log"), "a") as log:  # the child keeps its copy
-                running.append(subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT))
-        time.sleep(5)
+                running.append((path, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)))
+        if pending or running:
+            time.sleep(poll_seconds)
+    return failed
+
+
+def exit_if_failed(failed: list[Path]) -> None:
+    """After the report: exit with an error naming the runs `train_all` saw fail, if any."""
+    if failed:
+        exit_with_error(f"{len(failed)} run(s) failed, see their logs: " + ", ".join(str(p.with_suffix(".log"))
+                                                                                   for p in failed))
 
 
 BASELINES = ("lawnmower", "greedy", "planner", "planner:3", "planner:4")  # the planner at horizons 2, 3, 4
@@ -424,10 +443,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.earlier is not None and not args.earlier.is_file():
         exit_with_error(f"--earlier: no such file: {args.earlier}")
     out = Path(args.out)
-    if not args.report:
-        train_all({run_dir(out, v, s): train_command(out, v, s) for v in args.variants for s in args.seeds}, args.jobs)
+    failed = [] if args.report else train_all(
+        {run_dir(out, v, s): train_command(out, v, s) for v in args.variants for s in args.seeds}, args.jobs)
     earlier = earlier_curves(args.earlier) if args.earlier is not None else None
     print(report(out, args.variants, args.seeds, args.ppo, earlier, args.planners), end="")
+    exit_if_failed(failed)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from experiments.study import baselines, finished, run_command, run_curve, train_all
+from experiments.study import baselines, exit_if_failed, finished, run_command, run_curve, train_all
 from mapping_jax.cli import exit_with_error
 
 
@@ -150,10 +150,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.env_steps < 1_000 or args.jobs < 1:
         exit_with_error(f"--env-steps must be >= 1000 and --jobs >= 1, got {args.env_steps} and {args.jobs}")
     rows = [by_id[r] for r in args.rows]
-    if not args.report:
-        train_all({run_dir(args.out, r, s): train_command(args.out, r, s, args.env_steps)
-                   for r in rows if r.preset is not None for s in args.seeds}, args.jobs)
+    failed = [] if args.report else train_all(
+        {run_dir(args.out, r, s): train_command(args.out, r, s, args.env_steps)
+         for r in rows if r.preset is not None for s in args.seeds}, args.jobs)
     print(report(args.out, rows, args.seeds), end="")
+    exit_if_failed(failed)
 
 
 if __name__ == "__main__":

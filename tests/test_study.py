@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 import shutil
+import sys
 from typing import NamedTuple
 
 import numpy as np
@@ -43,6 +44,24 @@ def test_train_command_starts_then_resumes_each_run(tmp_path):
     shutil.rmtree(run / "checkpoints")  # a finished run's records copied without its checkpoints: left alone
     save_checkpoint(run / "policy", {"x": np.zeros(2)}, {"iteration": 1}, tag=1)
     assert study.train_command(tmp_path, "ego_stagger", 1) == resumed and run.exists()
+
+
+def test_train_all_skips_finished_runs_and_reports_failed_ones(tmp_path, capsys):
+    python = lambda code: [sys.executable, "-c", code]
+    done, good, bad = tmp_path / "done_s0", tmp_path / "good_s0", tmp_path / "bad_s0"
+    done.mkdir()
+    (done / "final_eval.json").write_text("{}")
+    commands = {done: python("raise SystemExit(3)"),  # finished: not run
+                good: python(f"open({str(good / 'final_eval.json')!r}, 'w').write('{{}}')"),
+                bad: python("print('error: no checkpoint to resume'); raise SystemExit(2)")}
+    good.mkdir()
+    assert study.train_all(commands, jobs=2, poll_seconds=0.01) == [bad]
+    assert study.finished(good) and not study.finished(bad)
+    assert f"error: {bad}: training exited with status 2: error: no checkpoint to resume" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as stop:
+        study.exit_if_failed([bad])
+    assert stop.value.code == 2 and str(tmp_path / "bad_s0.log") in capsys.readouterr().err
+    study.exit_if_failed([])  # nothing failed: returns
 
 
 def test_a_finalist_is_its_preset_on_its_own_schedule(tmp_path):
