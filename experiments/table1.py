@@ -9,8 +9,9 @@ A learned row is its preset (the paper's hyper-parameters, `agents.presets`)
 with the schedule scaled to the budget of `--env-steps` N (`budget_sets`):
 the paper trains 10M steps, decays theta and switches exploration off at 5M
 (DDDQN: never) and starts learning at 50k, so here total N, decay and off at
-N / 2, learning from N / 200; the replay keeps its 1.5M rows unless N is smaller. "ours" is
-a preset trained on its own schedule (`--env-steps` does not apply). Each
+N / 2, learning from N / 200; the replay keeps its 1.5M rows unless N is
+smaller. "ours" is a preset trained on its own schedule (`--env-steps` does
+not apply). Each
 (row, seed) is one `experiments.train` run in `OUT/<map>/<slug>_s<seed>`:
 finished runs are skipped, interrupted ones resume bit for bit.
 
