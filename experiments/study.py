@@ -117,7 +117,7 @@ VARIANTS: dict[str, Variant] = {
                                           "off_step=345600")),
     # Twice the batch (128 instead of 64) on the control's schedule: the control's validation stops gaining from
     # 200k env steps on, and more env steps did not help (cpu_value_2h), so spend the two-hour budget on less
-    # gradient noise per update instead (1.6x the control's cost per env step, measured side by side).
+    # gradient noise per update instead (2.3x the control's cost per env step: experiments.bench_train).
     "ne_batch128": Variant("cpu_no_entropy", ("batch_size=128",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
