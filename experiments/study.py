@@ -185,13 +185,14 @@ def train_all(commands: dict[Path, list[str]], jobs: int, is_finished=finished, 
     running: list[tuple[Path, subprocess.Popen]] = []
     failed: list[Path] = []
     while pending or running:
-        for path, process in running:
-            if process.poll():
+        ended = [(path, p) for path, p in running if p.poll() is not None]  # one poll: none ends unseen
+        running = [item for item in running if item not in ended]
+        for path, process in ended:
+            if process.returncode:
                 lines = path.with_suffix(".log").read_text().splitlines() or [""]
                 print(f"error: {path}: training exited with status {process.returncode}: {lines[-1]}",
                       file=sys.stderr, flush=True)
                 failed.append(path)
-        running = [(path, p) for path, p in running if p.poll() is None]
         while pending and len(running) < jobs:
             path, command = pending.pop(0)
             print(" ".join(command[1:]), flush=True)
