@@ -169,6 +169,7 @@ class NetworkConfig(_Part):
     local_radius: Optional[int] = None  # None = off; r: the (2r+1)^2 cells around the agent, raw, into the dense layer
     move_values: bool = False  # each move's sensing rate (the planner's value map at its pose) into the dense layer
     pose_radius: Optional[int] = None  # None = off; r: the value map at the (2r+1)^2 poses within r moves, too
+    move_head: bool = False  # a per-move advantage term, its weights shared by all moves (networks.MoveHead)
     dueling: bool = True
     num_atoms: int = 51
     v_min: float = -10.0
@@ -193,6 +194,8 @@ class NetworkConfig(_Part):
             (self.pose_radius is None or (self.pose_radius >= 1 and VIEW_ENV.get(self.view) == "mapping"),
              f"pose_radius must be >= 1 (None = off) on an egocentric mapping view, got {self.pose_radius} "
              f"with view={self.view!r}"),
+            (not self.move_head or self.view == "egocentric_value",
+             f"move_head needs view='egocentric_value', got view={self.view!r}"),
         ]
 
 
@@ -262,6 +265,8 @@ class ExplorationConfig(_Part):
     eps_final: float = 0.01
     off_step: Optional[int] = 5_000_000  # eps = 0 (and noisy acting off) from this env step; None = never
     noisy_acting_off: bool = True  # Rainbow: act with the mean weights once exploration is off
+    demo_envs: int = 0  # the first k training envs act by the env's expert (agents.demos), not the network
+    demo_horizon: int = 2  # the expert's planning horizon (the mapping env's: agents.planner)
 
     def rules(self):
         return [
@@ -270,6 +275,8 @@ class ExplorationConfig(_Part):
             (self.decay_steps >= 1, f"decay_steps must be >= 1, got {self.decay_steps}"),
             (0 <= self.eps_final <= self.eps_start <= 1, "need 0 <= eps_final <= eps_start <= 1"),
             (self.off_step is None or self.off_step >= 1, f"off_step must be >= 1 (None = never), got {self.off_step}"),
+            (self.demo_envs >= 0, f"demo_envs must be >= 0, got {self.demo_envs}"),
+            (self.demo_horizon >= 1, f"demo_horizon must be >= 1, got {self.demo_horizon}"),
         ]
 
 
@@ -370,6 +377,10 @@ class TrainConfig:
              f"learning_starts={schedule.learning_starts} must be >= batch_size={replay.batch_size}"),
             (schedule.learning_starts <= replay.buffer_size,
              f"learning_starts={schedule.learning_starts} exceeds buffer_size={replay.buffer_size}"),
+            (self.exploration.demo_envs < schedule.num_envs,
+             f"demo_envs={self.exploration.demo_envs} must leave the network some of the num_envs={schedule.num_envs}"),
+            (self.exploration.demo_envs == 0 or schedule.devices == 1,
+             f"demo_envs needs devices=1, got devices={schedule.devices}"),
         ]
         problems = [message for ok, message in rules if not ok]
         if not problems and env.kind == "mapping":

@@ -44,6 +44,7 @@ class LearnerEnv(NamedTuple):
     entropy: Callable[[Any], Array]  # state -> () float32 H(s), the uncertainty left (eq. 30)
     compact: Callable[[Any], Any]  # state -> storable pytree (small dtypes)
     expand: Callable[[Any], Array]  # compact(state) -> obs, bitwise what `observe` would give up to storage rounding
+    expert: Callable[[int], Any] | None = None  # horizon -> `agents.demos.Expert` (None: no expert, no demos)
 
 
 def make_env(config: EnvConfig, maps: Any = None) -> LearnerEnv:
@@ -87,6 +88,8 @@ def mapping_env(config: EnvConfig, maps: Any) -> LearnerEnv:
     Concrete maps are checked against the env here (`validate_source`): a
     ValueError names heights out of the range or a wrong grid.
     """
+    from agents.demos import Expert
+    from agents.planner import planner_policy
     from mapping_jax.env import legal_action_mask, reset, step_auto_reset
     from mapping_jax.maps.bank import validate_source
     from mapping_jax.observation import observe
@@ -110,6 +113,12 @@ def mapping_env(config: EnvConfig, maps: Any) -> LearnerEnv:
                           rotation=record.rotation.astype(jnp.int32))
         return observe(state, params)
 
+    def expert(horizon: int) -> Expert:
+        """The planner of `agents.planner` (the learner's reward, given horizon, discount 0.9)."""
+        planner = planner_policy(horizon)
+        return Expert(init=lambda state: planner.init(None, state, params),
+                      act=lambda key, state, carry: planner.act(key, None, state, carry, params)[0])
+
     size_x, size_y, _ = params.grid_shape
     return LearnerEnv(
         obs_shape=params.obs_shape,
@@ -125,6 +134,7 @@ def mapping_env(config: EnvConfig, maps: Any) -> LearnerEnv:
         entropy=lambda state: state.entropy_sum,
         compact=compact,
         expand=expand,
+        expert=expert,
     )
 
 

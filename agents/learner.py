@@ -43,6 +43,7 @@ import optax
 from flax import struct
 
 from agents import exploration
+from agents.demos import learner_envs, make_demos
 from agents.config import OptimiserConfig, TrainConfig
 from agents.devices import DataParallel, replicated_value, to_host
 from agents.envs import LearnerEnv
@@ -67,6 +68,7 @@ class TrainState:
     updates: Array  # () int32, gradient updates done
     iteration: Array  # () int32
     episode_return: Array  # (B,) float32, running undiscounted return
+    demo_carry: Any = None  # the expert's per-episode carry of the demo envs (`agents.demos`); None without
 
 
 class TrainFns(NamedTuple):
@@ -122,6 +124,8 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None) -
     support = categorical_support(net_config.num_atoms, net_config.v_min, net_config.v_max)
     theta0 = env.initial_entropy if config.exploration.theta0 is None else config.exploration.theta0
     rank_mode = config.replay.scheme == "rank"
+    demos = make_demos(env, config.exploration)  # None unless exploration.demo_envs > 0
+    counted = learner_envs(local_envs, demos)  # the envs whose episodes the training log reports (demos: 1 device)
 
     def q_out(variables: Variables, obs: Array, noise_key: Array | None, **kwargs):
         return network.apply(variables, obs, noise_key=noise_key, **kwargs)
@@ -150,6 +154,7 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None) -
             updates=jnp.zeros((), jnp.int32),
             iteration=jnp.zeros((), jnp.int32),
             episode_return=jnp.zeros((num_envs,), jnp.float32),
+            demo_carry=None if demos is None else demos.init(env_state),
         )
 
     # ---- one iteration: act, step, store --------------------------------------------------
@@ -160,14 +165,16 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None) -
             key_act, config.exploration, theta0, lambda k: q_out(ts.variables, obs, k).q_values, net_config.rainbow,
             ts.env_steps, jax.vmap(env.entropy)(ts.env_state), env.num_actions,
             shard=(first_env(), num_envs) if sharded else None)
+        if demos is not None:  # the first envs act by the expert (a key of their own: the others' stay as they were)
+            action = demos.act(jax.random.fold_in(key_act, 1), ts.env_state, ts.demo_carry, action)
         _, next_env, reward, terminated, truncated, info = jax.vmap(env.step)(
             mine(jax.random.split(key_step, num_envs)), ts.env_state, action)
         replay = replay_fns.store(ts.replay, ts.env_state, reward, terminated, truncated, info)
         done = terminated | truncated
         episode_return = ts.episode_return + reward
-        at_end = lambda values: psum(jnp.sum(jnp.where(done, values, 0)))
+        at_end = lambda values: psum(jnp.sum(jnp.where(done & counted, values, 0)))
         metrics = dict(
-            episodes=psum(jnp.sum(done)),
+            episodes=psum(jnp.sum(done & counted)),
             **{name: at_end(info[name]) for name in env.episode_metrics},
             episode_return=at_end(episode_return),
             collisions=psum(jnp.sum(info["collision"])),
@@ -175,7 +182,8 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None) -
             reward=pmean(jnp.mean(reward)),
         )
         ts = ts.replace(env_state=next_env, replay=replay, key=key, env_steps=ts.env_steps + num_envs,
-                        iteration=ts.iteration + 1, episode_return=jnp.where(done, 0.0, episode_return))
+                        iteration=ts.iteration + 1, episode_return=jnp.where(done, 0.0, episode_return),
+                        demo_carry=None if demos is None else demos.refresh(ts.demo_carry, next_env, done))
         return ts, metrics
 
     # ---- one gradient update ------------------------------------------------------------------

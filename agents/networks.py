@@ -36,8 +36,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from agents.views import (VIEWS, egocentric_view, grid_egocentric_view, local_cells, move_values, pose_values,
-                          square_offsets, value_channel)
+from agents.views import (VIEWS, egocentric_view, grid_egocentric_view, local_cells, move_pose_windows, move_values,
+                          move_windows, planar_moves, pose_values, square_offsets, value_channel, value_fields)
 
 Array = jax.Array
 
@@ -243,6 +243,47 @@ def categorical_support(num_atoms: int, v_min: float, v_max: float) -> Array:
     return jnp.linspace(v_min, v_max, num_atoms)
 
 
+class MoveHead(nn.Module):
+    """A per-move advantage term whose weights all moves share: each move is scored from what lies around
+    the cell it leads to, in the context of the whole map.
+
+    For move a, with its target cell t_a = agent + (dx_a, dy_a):
+        cells_a  the view's fine channels within `window_radius` of t_a (`views.move_windows`),
+        poses_a  the value map at the 3 x 3 poses around t_a (`views.move_pose_windows`),
+        fields_a the value channel's distance-weighted means around t_a at `scales`, and which way
+                 they rise (`views.value_fields`), and (dx_a, dy_a) itself;
+        A_a = head(relu(W_context features + W_move [cells_a, poses_a, fields_a, dx_a, dy_a])),
+    the two dense layers and the (noisy) output layer `head` being the same for every a.
+
+    __call__(features (B, F), view (B, S, S, 10) (`egocentric_view` with the value channel),
+             poses (B, (2R+1)^2) at square_offsets(R >= 2), moves (A, 2) NumPy, noise_key)
+      -> (B, A, N) advantage logits (N = outputs per action)
+    """
+
+    outputs: int
+    noisy: bool = True
+    sigma0: float = 0.5
+    hidden: int = 128
+    window_radius: int = 2
+    scales: tuple[float, ...] = (2.0, 4.0, 8.0, 16.0)
+    pose_radius = 2  # the poses it reads: within one move of each target
+
+    @nn.compact
+    def __call__(self, features: Array, view: Array, poses: Array, moves, noise_key: Array | None = None) -> Array:
+        batch, num_moves = features.shape[0], len(moves)
+        directions = jnp.broadcast_to(jnp.asarray(moves, jnp.float32), (batch, num_moves, 2))
+        per_move = jnp.concatenate([move_windows(view, moves, self.window_radius), move_pose_windows(poses, moves),
+                                    value_fields(view, moves, self.scales), directions], axis=-1)
+        hidden = nn.relu(nn.Dense(self.hidden, name="context")(features)[:, None]
+                         + nn.Dense(self.hidden, use_bias=False, name="move")(per_move))
+        hidden = hidden.reshape(batch * num_moves, self.hidden)
+        if self.noisy:
+            out = NoisyDense(self.outputs, self.sigma0, name="head")(hidden, noise_key)
+        else:
+            out = nn.Dense(self.outputs, name="head")(hidden)
+        return out.reshape(batch, num_moves, self.outputs)
+
+
 class QNetwork(nn.Module):
     """Q-network for DDDQN (distributional=False, noisy=False) and Rainbow.
 
@@ -252,7 +293,9 @@ class QNetwork(nn.Module):
     (noisy) dense layer per stream: with dueling=True a value stream (1 x N
     outputs) and an advantage stream (A x N outputs) combined by
     `dueling_combine`; N = num_atoms for C51, N = 1 otherwise. Only the head is noisy ("the last layer is modified to
-    be a noisy layer", section 5.2).
+    be a noisy layer", section 5.2). With move_head=True (view="egocentric_value") each move's advantage
+    also gets a term from one small network whose weights all moves share (`MoveHead`), so that a rule such
+    as "go where the reward is" is learnt once, not once per move.
 
     __call__(obs (B,H,W,C) float32, noise_key=None, update_spectral=False)
       -> QNetworkOutput(q_values (B, A), logits (B, A, N) or None)
@@ -274,6 +317,7 @@ class QNetwork(nn.Module):
     local_radius: int | None = None  # egocentric views: `local_cells` beside the torso's conv features
     move_values: bool = False  # mapping env: `move_values` beside them too
     pose_radius: int | None = None  # mapping env: `pose_values` at every pose within this many moves, too
+    move_head: bool = False  # view="egocentric_value": the shared per-move advantage term (`MoveHead`)
 
     @nn.compact
     def __call__(
@@ -284,10 +328,13 @@ class QNetwork(nn.Module):
     ) -> QNetworkOutput:
         if self.view not in VIEWS:
             raise ValueError(f"view must be one of {', '.join(VIEWS)}, got {self.view!r}")
-        needs_value = self.view == "egocentric_value" or self.move_values or self.pose_radius is not None
+        needs_value = self.view == "egocentric_value" or self.move_values or self.pose_radius is not None \
+            or self.move_head
         if needs_value and self.env_params is None:
-            raise ValueError("view='egocentric_value' (and move_values, pose_radius) needs the env's parameters "
-                             "(QNetwork.env_params)")
+            raise ValueError("view='egocentric_value' (and move_values, pose_radius, move_head) needs the env's "
+                             "parameters (QNetwork.env_params)")
+        if self.move_head and self.view != "egocentric_value":
+            raise ValueError(f"move_head needs view='egocentric_value', got view={self.view!r}")
         batch, raw = obs.shape[0], obs
         value = value_channel(obs, self.env_params) if needs_value else None
         if self.view == "egocentric":
@@ -299,8 +346,12 @@ class QNetwork(nn.Module):
         skip = []  # features handed to the torso's dense layer directly
         if self.move_values:
             skip.append(move_values(raw, value, self.env_params))
+        # the value map at the poses within `pose_radius` moves; the move head reads those within 2
+        grid_radius = max(self.pose_radius or 0, MoveHead.pose_radius if self.move_head else 0)
+        poses = pose_values(raw, value, self.env_params, square_offsets(grid_radius)) if grid_radius else None
         if self.pose_radius is not None:
-            skip.append(pose_values(raw, value, self.env_params, square_offsets(self.pose_radius)))
+            side, cut = 2 * grid_radius + 1, grid_radius - self.pose_radius
+            skip.append(poses.reshape(batch, side, side)[:, cut: side - cut, cut: side - cut].reshape(batch, -1))
         if self.local_radius is not None:
             skip.append(local_cells(obs, self.local_radius))
         skip = jnp.concatenate(skip, axis=-1) if skip else None
@@ -323,6 +374,10 @@ class QNetwork(nn.Module):
 
         advantages = head_layer(self.num_actions * outputs_per_action, advantage_key, "advantage")
         advantages = advantages.reshape(batch, self.num_actions, outputs_per_action)
+        if self.move_head:
+            move_key = None if advantage_key is None else jax.random.fold_in(advantage_key, 1)
+            advantages = advantages + MoveHead(outputs_per_action, self.noisy, self.sigma0)(
+                features, obs, poses, planar_moves(self.env_params), move_key)
         if self.dueling:
             value = head_layer(outputs_per_action, value_key, "value").reshape(batch, 1, outputs_per_action)
             out = dueling_combine(value, advantages)  # (B, A, N)
@@ -359,4 +414,5 @@ def make_network(config, num_actions: int, env_params: Any = None) -> QNetwork:
         local_radius=config.local_radius,
         move_values=config.move_values,
         pose_radius=config.pose_radius,
+        move_head=config.move_head,
     )

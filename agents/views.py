@@ -11,15 +11,19 @@ acting, replay and evaluation are unchanged by the choice (`agents.config.Networ
   local_cells           the raw cells around the agent, for the torso's dense layer
   move_values           each move's sensing rate (the planner's value map at the pose it leads to)
   pose_values           the same at any poses around the agent (`square_offsets`)
+  move_windows          per move: the view's cells around the cell it leads to
+  move_pose_windows     per move: the pose values around the pose it leads to
+  value_fields          per move: the remaining reward around its target, weighted by distance
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mapping_jax import gridworld
-from mapping_jax.dynamics import action_table
+from mapping_jax.dynamics import action_table, action_table_numpy
 from mapping_jax.litter import litter_prior, remaining_reward
 from mapping_jax.sensor import cast_rays
 
@@ -204,3 +208,51 @@ def pose_values(obs: Array, value: Array, params, offsets: Array) -> Array:
         return jax.vmap(rate)(offsets)
 
     return jax.vmap(one)(obs, value)
+
+
+def planar_moves(params) -> np.ndarray:
+    """(A, 2) int32 (dx, dy) of the planar action set's moves, as NumPy (concrete under jit)."""
+    if params.action_set not in ("planar4", "planar8"):
+        raise ValueError(f"the move head needs a planar action set (planar4, planar8), got {params.action_set!r}")
+    return action_table_numpy(params.action_set)[0][:, :2]
+
+
+def move_windows(view: Array, moves, radius: int) -> Array:
+    """(B, S, S, 2C) `egocentric_view`s and (A, 2) moves -> (B, A, (2r+1)^2 C): per move, the fine channels of
+    the cells within `radius` of the cell it leads to (`local_cells` centred on the move's target)."""
+    centre, channels = view.shape[1] // 2, view.shape[-1] // 2
+    crops = [view[:, centre + dx - radius: centre + dx + radius + 1, centre + dy - radius: centre + dy + radius + 1,
+                  :channels] for dx, dy in moves]
+    return jnp.stack(crops, axis=1).reshape(view.shape[0], len(moves), -1)
+
+
+def move_pose_windows(poses: Array, moves) -> Array:
+    """(B, (2R+1)^2) `pose_values` at `square_offsets(R)`, R >= 2, and (A, 2) moves -> (B, A, 9): per move,
+    the values at the 3 x 3 poses around the pose it leads to (a look-ahead of one more move)."""
+    side = int(round(poses.shape[1] ** 0.5))
+    grid, centre = poses.reshape(-1, side, side), side // 2
+    crops = [grid[:, centre + dx - 1: centre + dx + 2, centre + dy - 1: centre + dy + 2] for dx, dy in moves]
+    return jnp.stack(crops, axis=1).reshape(poses.shape[0], len(moves), 9)
+
+
+def value_fields(view: Array, moves, scales) -> Array:
+    """(B, S, S, 10) `egocentric_view`s with the `value_channel`, (A, 2) moves and L length scales (cells)
+    -> (B, A, 2L) float32: per move and scale s, the value channel's mean weighted by exp(-d / s), d the
+    distance of a cell from the move's target, then s times its excess over the same mean around the agent.
+
+    The first L say how much reward is left around where the move leads, the last L which way it lies (a
+    directional derivative, of order 1 at every scale): at the large scales they point across the map to the
+    unexplored valleys that the cells near the agent cannot show. Read from the coarse (2 x 2 pooled, whole
+    map) value channel, whose cell (i, j) is centred (2i - S + 1/2, 2j - S + 1/2) cells from the agent; off the
+    map the value is 0, and the weights are the same wherever the agent is, so the means are one matmul.
+    """
+    size, channels = view.shape[1], view.shape[-1] // 2
+    centres = 2.0 * np.arange(size) - size + 0.5
+    targets = np.concatenate([np.zeros((1, 2)), np.asarray(moves, np.float64)])  # the agent, then the moves
+    dx = centres[None, :, None] - targets[:, 0, None, None]
+    dy = centres[None, None, :] - targets[:, 1, None, None]
+    distance = np.sqrt(dx**2 + dy**2)  # (A+1, S, S)
+    weights = np.exp(-distance[:, None] / np.asarray(scales, np.float64)[None, :, None, None])  # (A+1, L, S, S)
+    weights /= weights.sum(axis=(2, 3), keepdims=True)
+    means = jnp.einsum("bij,klij->bkl", view[..., channels + 3], jnp.asarray(weights, view.dtype))  # (B, A+1, L)
+    return jnp.concatenate([means[:, 1:], jnp.asarray(scales, view.dtype) * (means[:, 1:] - means[:, :1])], axis=-1)

@@ -119,6 +119,11 @@ VARIANTS: dict[str, Variant] = {
     # 200k env steps on, and more env steps did not help (cpu_value_2h), so spend the two-hour budget on less
     # gradient noise per update instead (2.3x the control's cost per env step: experiments.bench_train).
     "ne_batch128": Variant("cpu_no_entropy", ("batch_size=128",)),
+    # A second advantage term from one small network shared by all moves (networks.MoveHead): each move scored from
+    # the cells, pose values and distance-weighted remaining reward around where it leads.
+    "ne_move_head": Variant("cpu_no_entropy", ("move_head=true",)),
+    # 4 of the 32 training envs act by the horizon-2 planner (agents.demos): demonstrations in the replay.
+    "ne_demos4": Variant("cpu_no_entropy", ("demo_envs=4",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)

@@ -33,7 +33,8 @@ AXIS_TRANSLATIONS = PLANAR4 + [(0, 0, 1), (0, 0, -1)]
 
 
 @functools.lru_cache(maxsize=8)
-def _action_table_numpy(action_set: str) -> tuple[np.ndarray, np.ndarray]:
+def action_table_numpy(action_set: str) -> tuple[np.ndarray, np.ndarray]:
+    """`action_table` as NumPy constants, for shapes and slices fixed at trace time."""
     if action_set == "planar4":
         translations, turns = PLANAR4, []
     elif action_set == "planar8":
@@ -54,7 +55,7 @@ def _action_table_numpy(action_set: str) -> tuple[np.ndarray, np.ndarray]:
 
 def action_table(params: EnvParams) -> tuple[chex.Array, chex.Array]:
     """(A, 3) int32 agent-frame translations and (A, 3, 3) int32 rotation changes A_R."""
-    moves, rotations = _action_table_numpy(params.action_set)
+    moves, rotations = action_table_numpy(params.action_set)
     return jnp.asarray(moves), jnp.asarray(rotations)
 
 

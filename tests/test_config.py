@@ -128,6 +128,8 @@ def test_each_agent_centred_view_needs_its_env():
         NetworkConfig(view="egocentric", pose_radius=0)
     with pytest.raises(ValueError, match="pose_radius must be >= 1 .* got 2 with view='global'"):
         NetworkConfig(pose_radius=2)
+    with pytest.raises(ValueError, match="move_head needs view='egocentric_value', got view='egocentric'"):
+        NetworkConfig(view="egocentric", move_head=True)
 
 
 def test_inf_only_where_it_means_something_and_ints_become_floats():

@@ -281,6 +281,42 @@ def test_mapping_env_stores_illegal_then_legal_and_rebuilds_observations():
     assert np.all(np.asarray(legal.discount) > 0) and int(rows.state.map_id[r, b]) in (0, 1)
 
 
+def test_demo_envs_act_by_the_planner_and_renew_its_carry_each_episode():
+    """exploration.demo_envs = 2: the first two envs take the planner's best action (its score is the maximum of
+    `planner_scores` at the state acted in), the others the network's; the expert's per-episode carry is the
+    planner's for the current episode after episodes end; the log counts the network's envs only."""
+    from agents.planner import planner_scores
+    from mapping_jax.maps.bank import MapBank
+
+    config = apply_overrides(get_config("tiny"), ["max_steps=5", "buffer_size=400", "demo_envs=2",
+                                                  "entropy_divisor=inf"])
+    params = config.env.params()
+    lo, hi = params.height_range
+    heights = np.random.default_rng(0).integers(lo, hi + 1, (2,) + params.grid_shape[:2])
+    env = make_env(config.env, MapBank(jnp.asarray(heights, jnp.int32)))
+    fns = make_train(config, env)
+    assert config.schedule.iterations_per_update == 1  # one act block = one iteration = one replay row
+    ts = fns.init(jax.random.PRNGKey(0))
+    scores = jax.jit(jax.vmap(lambda s, c: planner_scores(s, c, params, 2, 0.9)))
+    first = lambda tree: jax.tree.map(lambda a: a[:2], tree)
+    episodes, priors = 0, {np.asarray(ts.demo_carry.prior_logodds).tobytes()}
+    for row in range(7):  # crosses an episode end (5 steps) in every env
+        best = np.asarray(scores(first(ts.env_state), ts.demo_carry))  # before the block: it donates ts
+        ts, metrics = fns.act_block(ts)
+        episodes += int(np.sum(metrics["episodes"]))
+        taken = np.asarray(ts.replay.rows.action[row, :2])
+        np.testing.assert_allclose(best[np.arange(2), taken], best.max(axis=1), rtol=1e-6)
+        renewed = jax.jit(jax.vmap(env.expert(2).init))(first(ts.env_state))
+        assert jax.tree.all(jax.tree.map(lambda a, b: bool(jnp.array_equal(a, b)), renewed, ts.demo_carry))
+        priors.add(np.asarray(ts.demo_carry.prior_logodds).tobytes())
+    assert len(priors) == 2  # the new episodes' maps differ: the carry was renewed
+    assert episodes == 2  # the two network envs' episodes ended once each; the demo envs' are not counted
+    with pytest.raises(ValueError, match="demo_envs=4 must leave the network some of the num_envs=4"):
+        apply_overrides(config, ["demo_envs=4"])
+    with pytest.raises(ValueError, match="demo_envs needs an env with an expert"):
+        small_fns("demo_envs=1")
+
+
 def test_mapping_env_rejects_maps_out_of_the_height_range():
     """The learner's env checks its maps where they are handed over (not inside the jitted step)."""
     from mapping_jax.maps.bank import MapBank

@@ -252,3 +252,40 @@ def test_egocentric_value_network_sees_ten_channels():
     assert variables["params"]["ShallowTorso_0"]["Conv_0"]["kernel"].shape == (8, 8, 10, 32)
     q = jax.jit(lambda v, o: net.apply(v, o).q_values)(variables, obs)
     assert q.shape == (2, 8) and bool(jnp.all(jnp.isfinite(q)))
+
+
+def test_move_head_shares_its_weights_across_moves():
+    """`MoveHead` scores every move with the same weights: permuting the moves permutes its advantages (the
+    same noise too), and its parameters do not grow with the number of moves. In the QNetwork it sits beside
+    the per-move dense advantage layer; it needs the egocentric value view."""
+    from agents.networks import MoveHead, QNetwork, make_network
+    from agents.presets import get_config
+    from agents.views import egocentric_view, planar_moves, pose_values, square_offsets, value_channel
+    from mapping_jax.types import EnvParams
+
+    params = EnvParams.large(entropy_divisor=float("inf"))
+    obs = _obs(jax.random.PRNGKey(0), 3).at[..., 3].set(-1.0).at[:, 5, 7, 3].set(0.2)
+    value = value_channel(obs, params)
+    view, poses = egocentric_view(obs, value), pose_values(obs, value, params, square_offsets(2))
+    features = jax.random.normal(jax.random.PRNGKey(2), (3, 512))
+    moves = planar_moves(params)
+    head = MoveHead(outputs=11)
+    variables = head.init(jax.random.PRNGKey(1), features, view, poses, moves)
+    four = head.init(jax.random.PRNGKey(1), features, view, poses, moves[:4])
+    assert jax.tree.map(jnp.shape, variables) == jax.tree.map(jnp.shape, four)
+    perm = np.array([3, 0, 7, 5, 1, 6, 2, 4])
+    for key in (None, jax.random.PRNGKey(9)):
+        out = head.apply(variables, features, view, poses, moves, key)
+        permuted = head.apply(variables, features, view, poses, moves[perm], key)
+        assert out.shape == (3, 8, 11) and np.ptp(np.asarray(out)) > 0
+        np.testing.assert_allclose(permuted, out[:, perm], rtol=1e-5, atol=1e-6)
+
+    config = get_config("cpu_no_entropy", network=dict(move_head=True))
+    net = make_network(config.network, 8, config.env.network_env_params())
+    full = jax.jit(net.init)(jax.random.PRNGKey(1), obs)
+    assert set(full["params"]["MoveHead_0"]) == {"context", "move", "head"} and "advantage" in full["params"]
+    q = jax.jit(lambda v, o, k: net.apply(v, o, noise_key=k).q_values)(full, obs, jax.random.PRNGKey(3))
+    assert q.shape == (3, 8) and bool(jnp.all(jnp.isfinite(q)))
+    with pytest.raises(ValueError, match="move_head needs view='egocentric_value', got view='egocentric'"):
+        QNetwork(num_actions=8, torso="shallow", view="egocentric", move_head=True,
+                 env_params=params).init(jax.random.PRNGKey(1), obs)

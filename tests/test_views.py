@@ -220,3 +220,80 @@ def test_move_and_pose_values_are_the_planners_value_map():
     with pytest.raises(ValueError, match="move_values and pose_values need a planar action set"):
         full = EnvParams.large(action_set="full")
         move_values(obs, value_channel(obs, full), full)
+
+
+def test_move_windows_are_the_cells_around_each_moves_target():
+    """`move_windows`: for every move, the view's fine channels at its target cell + (di, dj), |di|, |dj| <= r, in
+    that order, the outside values off the map; the window of the move (0, 0) is `local_cells`."""
+    from agents.views import egocentric_view, local_cells, move_windows, planar_moves
+    from mapping_jax.types import EnvParams
+
+    moves, radius = planar_moves(EnvParams.large()), 2
+    obs = np.array(jax.random.uniform(jax.random.PRNGKey(3), (4, 34, 34, 5), minval=-1.0, maxval=1.0))
+    obs[..., 3] = -1.0
+    cells = [(0, 0), (16, 16), (31, 2), (1, 30)]
+    for b, (x, y) in enumerate(cells):
+        obs[b, x + 1, y + 1, 3] = 0.5
+    extra = np.asarray(jax.random.uniform(jax.random.PRNGKey(7), (4, 32, 32)))
+    view = jax.jit(egocentric_view)(jnp.asarray(obs), jnp.asarray(extra))
+    got = np.asarray(move_windows(view, moves, radius))
+    assert moves.shape == (8, 2) and got.shape == (4, 8, 25 * 5)
+    for b, (x, y) in enumerate(cells):
+        for a, (dx, dy) in enumerate(moves):
+            expected = []
+            for i in range(x + dx - radius, x + dx + radius + 1):
+                for j in range(y + dy - radius, y + dy + radius + 1):
+                    inside = 0 <= i < 32 and 0 <= j < 32
+                    expected.append([*obs[b, i + 1, j + 1, :3], extra[b, i, j], 1.0] if inside else
+                                    [1.0, 0.0, -1.0, 0.0, -1.0])
+            np.testing.assert_allclose(got[b, a], np.ravel(expected), atol=1e-6)
+    np.testing.assert_array_equal(move_windows(view, np.zeros((1, 2), np.int32), radius)[:, 0],
+                                  local_cells(view, radius))
+    with pytest.raises(ValueError, match="the move head needs a planar action set"):
+        planar_moves(EnvParams.large(action_set="full"))
+
+
+def test_move_pose_windows_are_the_pose_values_around_each_moves_target():
+    """`move_pose_windows` of the 25 `pose_values` within two moves = `pose_values` at target + the 9 offsets
+    within one move, computed directly, for every move."""
+    from agents.views import move_pose_windows, planar_moves, pose_values, square_offsets, value_channel
+    from mapping_jax.env import reset
+    from mapping_jax.types import EnvParams
+    from tests.conftest import random_bank
+
+    params = EnvParams.large()
+    bank = random_bank(params, n=3)
+    obs, _ = jax.jit(jax.vmap(lambda k: reset(k, params, bank)))(jax.random.split(jax.random.PRNGKey(5), 3))
+    moves = planar_moves(params)
+    value = value_channel(obs, params)
+    got = move_pose_windows(pose_values(obs, value, params, square_offsets(2)), moves)
+    assert got.shape == (3, 8, 9)
+    for a, move in enumerate(moves):
+        direct = pose_values(obs, value, params, jnp.asarray(move) + square_offsets(1))
+        np.testing.assert_allclose(got[:, a], direct, rtol=1e-6, atol=1e-7)
+    assert np.ptp(np.asarray(got)) > 0  # the poses differ: the test compares something
+
+
+def test_value_fields_closed_form():
+    """`value_fields` on views whose coarse value channel is constant (means = the constant, no direction) and
+    a single cell of value 10.5 cells east of the agent (the means are its weight exp(-d/s) / sum of the weights,
+    the move east rises towards it, the move west falls away from it)."""
+    from agents.views import planar_moves, value_fields
+    from mapping_jax.types import EnvParams
+
+    moves, scales, size = planar_moves(EnvParams.large()), (2.0, 8.0), 32
+    view = np.zeros((2, size, size, 10), np.float32)
+    view[0, :, :, 8] = 0.3
+    view[1, size // 2 + 5, size // 2, 8] = 1.0  # coarse cell centred (10.5, 0.5) cells from the agent
+    got = np.asarray(jax.jit(value_fields, static_argnums=(1, 2))(jnp.asarray(view), tuple(map(tuple, moves)),
+                                                                   scales))
+    assert got.shape == (2, 8, 4)
+    np.testing.assert_allclose(got[0, :, :2], 0.3, rtol=1e-5)
+    np.testing.assert_allclose(got[0, :, 2:], 0.0, atol=1e-5)
+    for a, (dx, dy) in enumerate(moves):
+        for k, s in enumerate(scales):
+            weight = lambda i, j: np.exp(-np.hypot(2 * i - size + 0.5 - dx, 2 * j - size + 0.5 - dy) / s)
+            total = sum(weight(i, j) for i in range(size) for j in range(size))
+            np.testing.assert_allclose(got[1, a, k], weight(size // 2 + 5, size // 2) / total, rtol=1e-4)
+    east, west = [int(np.flatnonzero((moves == m).all(axis=1))[0]) for m in ((1, 0), (-1, 0))]
+    assert np.all(got[1, east, 2:] > 0) and np.all(got[1, west, 2:] < 0)
