@@ -43,8 +43,8 @@ import optax
 from flax import struct
 
 from agents import exploration
-from agents.demos import learner_envs, make_demos
 from agents.config import OptimiserConfig, TrainConfig
+from agents.demos import learner_envs, make_demos
 from agents.devices import DataParallel, replicated_value, to_host
 from agents.envs import LearnerEnv
 from agents.losses import priority_signal, q_learning_loss
