@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mapping_jax import gridworld
-from mapping_jax.dynamics import action_table, action_table_numpy
+from mapping_jax.dynamics import action_table_numpy
 from mapping_jax.litter import litter_prior, remaining_reward
 from mapping_jax.sensor import cast_rays
 
@@ -164,7 +164,7 @@ def move_values(obs: Array, value: Array, params) -> Array:
     to (`pose_values` at the action table's offsets): the planner's estimate
     of the reward per step of sensing from there.
     """
-    return pose_values(obs, value, params, action_table(params)[0][:, :2])
+    return pose_values(obs, value, params, planar_moves(params))
 
 
 def square_offsets(radius: int) -> Array:
@@ -184,9 +184,7 @@ def pose_values(obs: Array, value: Array, params, offsets: Array) -> Array:
     seafloor get 0. Planar action sets only (the rays are cast with the
     identity attitude), as for the planner.
     """
-    if params.action_set not in ("planar4", "planar8"):
-        raise ValueError("move_values and pose_values need a planar action set (planar4, planar8), "
-                         f"got {params.action_set!r}")
+    planar_moves(params)  # ValueError for an action set that is not planar
     size_x, size_y, levels = params.grid_shape
     scale = 1.0 / params.litter_divisor + 1.0 / params.entropy_divisor
 
@@ -211,9 +209,13 @@ def pose_values(obs: Array, value: Array, params, offsets: Array) -> Array:
 
 
 def planar_moves(params) -> np.ndarray:
-    """(A, 2) int32 (dx, dy) of the planar action set's moves, as NumPy (concrete under jit)."""
+    """(A, 2) int32 (dx, dy) of the planar action set's moves, as NumPy (concrete under jit).
+
+    ValueError for any other action set: the value features cast their rays with the identity attitude.
+    """
     if params.action_set not in ("planar4", "planar8"):
-        raise ValueError(f"the move head needs a planar action set (planar4, planar8), got {params.action_set!r}")
+        raise ValueError("move_values, pose_values and the move head need a planar action set (planar4, planar8), "
+                         f"got {params.action_set!r}")
     return action_table_numpy(params.action_set)[0][:, :2]
 
 

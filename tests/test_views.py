@@ -217,7 +217,7 @@ def test_move_and_pose_values_are_the_planners_value_map():
         np.testing.assert_allclose(around[b][inside], rates[poses[inside, 0] * 32 + poses[inside, 1]], rtol=1e-4,
                                    atol=1e-6)
         np.testing.assert_array_equal(around[b][~inside], 0.0)
-    with pytest.raises(ValueError, match="move_values and pose_values need a planar action set"):
+    with pytest.raises(ValueError, match="move_values, pose_values and the move head need a planar action set"):
         full = EnvParams.large(action_set="full")
         move_values(obs, value_channel(obs, full), full)
 
@@ -249,7 +249,7 @@ def test_move_windows_are_the_cells_around_each_moves_target():
             np.testing.assert_allclose(got[b, a], np.ravel(expected), atol=1e-6)
     np.testing.assert_array_equal(move_windows(view, np.zeros((1, 2), np.int32), radius)[:, 0],
                                   local_cells(view, radius))
-    with pytest.raises(ValueError, match="the move head needs a planar action set"):
+    with pytest.raises(ValueError, match="move_values, pose_values and the move head need a planar action set"):
         planar_moves(EnvParams.large(action_set="full"))
 
 
