@@ -209,6 +209,10 @@ class OptimiserConfig(_Part):
     max_grad_norm: Optional[float] = 10.0  # None = no clipping
     huber_delta: Optional[float] = None  # DDDQN only; None = squared TD error (eq. 23)
     target_update_period: int = 2000  # gradient updates between target-net copies
+    # Polyak averaging: validation and the saved policy use an exponential moving average of the online
+    # parameters, decaying by this factor per update (mean age 1 / (1 - policy_ema) updates); None = the
+    # online parameters themselves. Training (acting, targets) always uses the online ones.
+    policy_ema: Optional[float] = None
 
     def rules(self):
         return [
@@ -219,6 +223,8 @@ class OptimiserConfig(_Part):
             (self.max_grad_norm is None or self.max_grad_norm > 0, f"max_grad_norm must be > 0 (None = off), got {self.max_grad_norm}"),
             (self.huber_delta is None or self.huber_delta > 0, f"huber_delta must be > 0 (None = off), got {self.huber_delta}"),
             (self.target_update_period >= 1, f"target_update_period must be >= 1, got {self.target_update_period}"),
+            (self.policy_ema is None or 0 < self.policy_ema < 1,
+             f"policy_ema must be in (0, 1) (None = off), got {self.policy_ema}"),
         ]
 
 

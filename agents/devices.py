@@ -45,7 +45,7 @@ class DataParallel:
         self.wait = mesh.devices.flat[0].platform == "cpu"  # see the module docstring
         self.specs = state_type(variables=WHOLE, target_variables=WHOLE, opt_state=WHOLE, env_state=SPLIT,
                                 replay=SPLIT, key=WHOLE, env_steps=WHOLE, updates=WHOLE, iteration=WHOLE,
-                                episode_return=SPLIT)
+                                episode_return=SPLIT, average_params=WHOLE)
 
         def init_stacked(key):  # `init` builds one device's replay: one copy per device
             ts = init(key)

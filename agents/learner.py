@@ -69,6 +69,15 @@ class TrainState:
     iteration: Array  # () int32
     episode_return: Array  # (B,) float32, running undiscounted return
     demo_carry: Any = None  # the expert's per-episode carry of the demo envs (`agents.demos`); None without
+    average_params: Any = None  # optimiser.policy_ema: the moving average of variables["params"]; None without
+
+
+def policy_variables(ts: TrainState) -> Variables:
+    """The variables validation and the saved policy use: the online ones, with their parameters replaced
+    by the moving average when `optimiser.policy_ema` is on."""
+    if ts.average_params is None:
+        return ts.variables
+    return {**ts.variables, "params": ts.average_params}
 
 
 class TrainFns(NamedTuple):
@@ -155,6 +164,7 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None) -
             iteration=jnp.zeros((), jnp.int32),
             episode_return=jnp.zeros((num_envs,), jnp.float32),
             demo_carry=None if demos is None else demos.init(env_state),
+            average_params=None if optimiser.policy_ema is None else jax.tree.map(jnp.copy, variables["params"]),
         )
 
     # ---- one iteration: act, step, store --------------------------------------------------
@@ -242,8 +252,12 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None) -
             carry, info = update(carry, key_update, ts.env_steps)
             stats.append(info)
         variables, target_variables, opt_state, updates, replay = carry
+        average = ts.average_params
+        if average is not None:  # once per block, by the decay of its updates_per_iteration updates
+            keep = optimiser.policy_ema ** schedule.updates_per_iteration
+            average = jax.tree.map(lambda a, p: keep * a + (1.0 - keep) * p, average, variables["params"])
         ts = ts.replace(variables=variables, target_variables=target_variables, opt_state=opt_state,
-                        updates=updates, key=key, replay=replay)
+                        updates=updates, key=key, replay=replay, average_params=average)
         stats = jax.tree.map(lambda *x: jnp.mean(jnp.stack(x)), *stats)
         return ts, stats | {"n_updates": jnp.int32(schedule.updates_per_iteration)}
 

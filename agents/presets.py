@@ -16,7 +16,8 @@ torso's features (`agents.views.move_values`); `cpu_pose`, `cpu_move`
 with that value map at every pose within two moves (`agents.views.pose_values`);
 `cpu_stack`, `cpu_pose` with gamma 0.95 and 150 generated training maps;
 `cpu_gamma90`, `cpu_stack` with gamma 0.9; `cpu_no_entropy`, `cpu_gamma90` rewarded
-for litter only (no entropy term), the learning study's best; `tiny`
+for litter only (no entropy term); `cpu_move_head`, `cpu_no_entropy` with a move head shared by all
+moves and its parameters' moving average as the policy, the learning study's best; `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -68,6 +69,7 @@ _CPU_VALUE_2H = _with(_CPU_VALUE, exploration=dict(decay_steps=960_000, off_step
                       schedule=dict(total_env_steps=1_920_000))
 _CPU_STACK = _with(_CPU_POSE, env=dict(generated_maps=150), replay=dict(gamma=0.95))
 _CPU_GAMMA90 = _with(_CPU_STACK, replay=dict(gamma=0.9))
+_CPU_NO_ENTROPY = _with(_CPU_GAMMA90, env=dict(entropy_divisor=math.inf))
 
 PRESETS: dict[str, TrainConfig] = {
     # Section 5.1: DDDQN on the small map, l = 10, h = 100, Adam 1e-7, 800 steps, exploration never off.
@@ -112,8 +114,12 @@ PRESETS: dict[str, TrainConfig] = {
     # stack_gamma90, the best 3-seed mean of round 7 (results/study.md).
     "cpu_gamma90": _CPU_GAMMA90,
     # cpu_gamma90 rewarded for the litter it finds only (entropy_divisor=inf: the paper's h -> infinity,
-    # Figure 15's ablation): the study's g90_no_entropy, the best 3-seed mean so far (results/study.md, round 9).
-    "cpu_no_entropy": _with(_CPU_GAMMA90, env=dict(entropy_divisor=math.inf)),
+    # Figure 15's ablation): the study's g90_no_entropy, the best 3-seed mean of round 9 (results/study.md).
+    "cpu_no_entropy": _CPU_NO_ENTROPY,
+    # cpu_no_entropy plus a per-move advantage term whose weights all moves share (networks.MoveHead), validated
+    # and saved as the moving average of its parameters (optimiser.policy_ema, mean age 5000 updates): the study's
+    # ne_move_head_ema, the best 3-seed mean so far (results/study.md, round 14).
+    "cpu_move_head": _with(_CPU_NO_ENTROPY, network=dict(move_head=True), optimiser=dict(policy_ema=0.9998)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

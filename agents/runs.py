@@ -9,7 +9,8 @@ A run directory holds:
   eval.jsonl             one line per validation: Table-1 rows after 50 steps, at step 350 and at the end
   training_curve.png     training-episode metric, loss; validation litter vs env steps and training minutes
   checkpoints/ckpt-*/    the whole TrainState (params, target, Adam, replay, env states, key)
-  policy/ckpt-*/         the online network only, for `policy_from_run`
+  policy/ckpt-*/         the policy's network variables only, for `policy_from_run`: the online ones, or
+                         their moving average with `optimiser.policy_ema` (`learner.policy_variables`)
 
 Resuming restores the state of the last checkpoint (if it is damaged, the
 older intact one kept beside it, with a warning) and truncates the metric
@@ -38,11 +39,11 @@ from agents.checkpoint import CheckpointError, load_latest, save_checkpoint
 from agents.config import TrainConfig
 from agents.envs import make_env
 from agents.devices import replicated_value
-from agents.learner import make_train, summarize_chunk
+from agents.learner import make_train, policy_variables, summarize_chunk
 from agents.networks import QNetwork, make_network
 
 CONFIG_FILE = "config.json"
-POLICY_DIR = "policy"  # online-network variables of the latest checkpoint (small)
+POLICY_DIR = "policy"  # the policy's variables of the latest checkpoint (`learner.policy_variables`; small)
 CHECKPOINT_DIR = "checkpoints"
 METRICS_FILE = "metrics.jsonl"
 EVAL_FILE = "eval.jsonl"
@@ -95,7 +96,7 @@ def load_config(run_dir: Path) -> TrainConfig:
 
 
 def load_run(run_dir) -> tuple[TrainConfig, QNetwork, Variables]:
-    """(config, network, online variables) of the latest intact policy saved in a run directory.
+    """(config, network, policy variables) of the latest intact policy saved in a run directory.
 
     A damaged latest policy checkpoint falls back to an older intact one with a
     warning (`agents.checkpoint.load_latest`); FileNotFoundError if there is none.
@@ -219,12 +220,12 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
         meta = dict(iteration=iteration, env_steps=int(host.env_steps),
                     metrics_lines=_count_lines(out / METRICS_FILE), eval_lines=_count_lines(out / EVAL_FILE))
         save_checkpoint(out / CHECKPOINT_DIR, host, meta, tag=iteration, keep=schedule.keep_checkpoints)
-        save_checkpoint(out / POLICY_DIR, host.variables, meta, tag=iteration, keep=1)
+        save_checkpoint(out / POLICY_DIR, policy_variables(host), meta, tag=iteration, keep=1)
         plot_run(out, episode_metric)
 
     def validation(env_steps: int) -> dict[str, Any]:
         t_eval = time.time()
-        result = validate(config, apply_fn, jax.tree.map(replicated_value, state.variables), val_maps)
+        result = validate(config, apply_fn, jax.tree.map(replicated_value, policy_variables(state)), val_maps)
         return dict(env_steps=env_steps, seconds=time.time() - t_eval, **result)
 
     def time_is_up() -> bool:  # the first process's clock decides for all

@@ -54,7 +54,7 @@ ROWS = (
     Row("large", "Deep Rainbow l=1 h=100", "rainbow_large_h100"),
     Row("large", "Shallow Rainbow l=1 h=100", "rainbow_large_shallow"),
     Row("large", "Deep Rainbow l=1 h=25 collision-free", "rainbow_large_collision_free"),
-    Row("large", "ours: cpu_no_entropy", "cpu_no_entropy"),  # not in PAPER: trained on its own schedule
+    Row("large", "ours: cpu_move_head", "cpu_move_head"),  # not in PAPER: trained on its own schedule
 )
 
 # The paper's Table 1: litter after 50 steps and at the end of the episode (of 63).

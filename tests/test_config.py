@@ -148,9 +148,10 @@ def test_all_problems_reported_at_once():
         ReplayConfig(n_step=0, gamma=2.0, q_floor=-1.0)
     assert all(name in str(info.value) for name in ("n_step", "gamma", "q_floor"))
     with pytest.raises(ValueError) as info:
-        TrainConfig.from_dict({"optimiser": {"lr": -1.0}, "replay": {"n_step": 0}, "schedule": {"bogus": 1}})
+        TrainConfig.from_dict({"optimiser": {"lr": -1.0, "policy_ema": 1.0}, "replay": {"n_step": 0},
+                               "schedule": {"bogus": 1}})
     text = str(info.value)
-    assert "lr" in text and "n_step" in text and "bogus" in text
+    assert "lr" in text and "n_step" in text and "bogus" in text and "policy_ema must be in (0, 1)" in text
 
 
 def test_old_flat_config_json_still_loads():
@@ -212,7 +213,8 @@ def test_cpu_move_presets_are_cpu_value_with_move_values():
 
 
 @pytest.mark.parametrize("name, variant", [("cpu_pose", "move_pose2"), ("cpu_stack", "pose_stack"),
-                                           ("cpu_gamma90", "stack_gamma90"), ("cpu_no_entropy", "g90_no_entropy")])
+                                           ("cpu_gamma90", "stack_gamma90"), ("cpu_no_entropy", "g90_no_entropy"),
+                                           ("cpu_move_head", "ne_move_head_ema")])
 def test_study_finalist_presets_are_their_study_variants(name, variant):
     """`experiments.train --config NAME` trains the study's VARIANT runs: the same config but for its name."""
     from experiments.study import VARIANTS

@@ -20,7 +20,7 @@ from agents.checkpoint import load_checkpoint, save_checkpoint
 from agents.config import ExplorationConfig, OptimiserConfig
 from agents.overrides import apply_overrides
 from agents.envs import coverage_env, make_env, rollout_returns
-from agents.learner import make_optimizer, make_train, summarize_chunk
+from agents.learner import make_optimizer, make_train, policy_variables, summarize_chunk
 from agents.policies import greedy_legal
 from agents.replay import sum_tree_set
 from agents.presets import get_config
@@ -206,6 +206,41 @@ def test_a_chunk_as_one_lax_scan_equals_the_host_loop(dddqn):
         np.testing.assert_allclose(np.asarray(metrics_a[name]), np.asarray(metrics_b[name]), rtol=1e-4, atol=1e-6)
     for x, y in zip(jax.tree.leaves((a.variables, a.replay)), jax.tree.leaves((b.variables, b.replay)), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+
+
+def test_policy_ema_is_a_moving_average_that_training_does_not_read(trained, tmp_path):
+    """optimiser.policy_ema = 0.9: after each learning block the average moves towards the online parameters by
+    1 - 0.9^updates_per_iteration, the online parameters train exactly as without it, and a run directory's
+    saved policy is the average (`learner.policy_variables`)."""
+    from agents.checkpoint import load_latest
+    from agents.runs import load_run, train
+
+    _, plain = trained
+    config, fns = small_fns("policy_ema=0.9")
+    keep = 0.9 ** config.schedule.updates_per_iteration
+    host = lambda tree: jax.tree.map(np.asarray, jax.device_get(tree))
+    ts, _ = fns.chunk(fns.init(jax.random.PRNGKey(0)))  # learning starts inside the first chunk
+    reference, _ = plain.chunk(plain.init(jax.random.PRNGKey(0)))
+    assert plain.init(jax.random.PRNGKey(0)).average_params is None
+    for _ in range(3):
+        before = host(ts.average_params)
+        ts, _ = fns.train_block(ts)
+        reference, _ = plain.train_block(reference)
+        after, online = host(ts.average_params), host(ts.variables["params"])
+        for a, b, p in zip(jax.tree.leaves(after), jax.tree.leaves(before), jax.tree.leaves(online), strict=True):
+            np.testing.assert_allclose(a, keep * b + (1 - keep) * p, rtol=1e-5, atol=1e-7)
+    for a, b in zip(jax.tree.leaves(ts.variables), jax.tree.leaves(reference.variables), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert policy_variables(ts)["params"] is ts.average_params and policy_variables(reference) is reference.variables
+
+    run = tmp_path / "run"
+    train(apply_overrides(config, ["total_env_steps=80"]), run, resuming=False, progress=False)
+    state_shape = jax.eval_shape(make_train(config, coverage_env(config.env)).init, jax.random.PRNGKey(0))
+    saved, _, _ = load_latest(run / "checkpoints", state_shape)
+    _, _, policy = load_run(run)
+    for a, b in zip(jax.tree.leaves(policy), jax.tree.leaves(policy_variables(saved)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), b)
+    assert not np.array_equal(jax.tree.leaves(policy)[0], jax.tree.leaves(saved.variables)[0])
 
 
 def test_staggered_starts_truncate_the_first_episodes_at_different_times(trained):
