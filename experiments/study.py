@@ -125,7 +125,7 @@ VARIANTS: dict[str, Variant] = {
     # 4 of the 32 training envs act by the horizon-2 planner (agents.demos): demonstrations in the replay.
     "ne_demos4": Variant("cpu_no_entropy", ("demo_envs=4",)),
     # ne_move_head validated and saved as the moving average of its parameters (optimiser.policy_ema, mean age
-    # 5000 updates = 80k env steps): single checkpoints' evaluations differ by up to 1.5 after 50 steps, and the
+    # 5000 updates = 80k env steps): single checkpoints' evaluations differ by up to 1.8 after 50 steps, and the
     # mean of the last two checkpoints' parameters was ahead of the last at step 400 in the three runs of round 13.
     "ne_move_head_ema": Variant("cpu_no_entropy", ("move_head=true", "policy_ema=0.9998")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
