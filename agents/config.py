@@ -120,7 +120,9 @@ class EnvConfig(_Part):
     generated_maps: int = 0  # mapping: maps of the learned generator added to the real training maps (maps.mixed_split)
     belief_dtype: Literal["int8", "float16"] = "int8"  # mapping: stored log-odds, clipped to +-belief_clip
     belief_clip: float = 20.0
-    layout: str = "random"  # coverage: a layout of `mapping_jax.gridworld.LAYOUTS` or "random"
+    # coverage: a layout of `mapping_jax.gridworld.LAYOUTS`, "random", or rows of '#' (obstacle) and '.' (free)
+    # joined by '/' ("..../.#../....")
+    layout: str = "random"
 
     def rules(self):
         return [

@@ -155,13 +155,16 @@ class CoverageRecord:
 def coverage_env(config: EnvConfig, layouts: Any = None) -> LearnerEnv:
     """`mapping_jax.gridworld` on `layouts` ((N, H, W) bool), by default `config.layout`.
 
-    `config.layout` "random": 64 random 12 x 12 layouts (key 0); else one named layout.
+    `config.layout` "random": 64 random 12 x 12 layouts (key 0); rows of '#' and '.' joined by '/': that
+    layout; else one named layout.
     """
     from mapping_jax import gridworld as gw
 
     if layouts is None:
         if config.layout == "random":
             layouts = gw.random_layouts(jax.random.key(0), 64)
+        elif "/" in config.layout:
+            layouts = gw.parse_layout(config.layout.replace("/", "\n"))[None]
         else:
             layouts = gw.layout_bank((config.layout,))
     bank = jnp.asarray(layouts, bool)

@@ -11,7 +11,9 @@ folder, so that xdist workers do not interleave. The compile cache is a
 fresh folder too (`-o cache_dir`), so every program is compiled as on a
 clean clone. Then it prints the totals, a table per file and the slowest
 tests. Times are summed over tests (the wall time is about that over the
-number of workers); compare runs only under the same load.
+number of workers); compare runs only under the same load. The last table
+sums the compiles per function name over all tests: a name compiled many
+times is a program that tests rebuild (or that misses the compile cache).
 """
 
 from __future__ import annotations
@@ -67,12 +69,15 @@ def pytest_runtest_logreport(report):  # under xdist the controller logs each te
 def summarize(lines: list[str], top: int = 20) -> str:
     """The tables for the logged `lines` ("test<TAB>function or TEST<TAB>seconds")."""
     test, compiled = {}, collections.defaultdict(float)
+    functions = collections.defaultdict(lambda: [0, 0.0])  # function -> [compiles, seconds], over all tests
     for line in lines:
         name, what, seconds = line.rstrip("\n").split("\t")
         if what == "TEST":
             test[name] = float(seconds)
         else:
             compiled[name] += float(seconds)
+            functions[what][0] += 1
+            functions[what][1] += float(seconds)
     per_file = collections.defaultdict(lambda: [0, 0.0, 0.0])
     for name, seconds in test.items():
         row = per_file[name.split("::")[0]]
@@ -83,12 +88,14 @@ def summarize(lines: list[str], top: int = 20) -> str:
     out += ["", "| test | s | compiling s |", "|---|---|---|"]
     out += [f"| {name} | {t:.1f} | {compiled.get(name, 0.0):.1f} |"
             for name, t in sorted(test.items(), key=lambda x: -x[1])[:top]]
+    out += ["", "| compiled function | compiles | s |", "|---|---|---|"]
+    out += [f"| {name} | {n} | {t:.1f} |" for name, (n, t) in sorted(functions.items(), key=lambda x: -x[1][1])[:top]]
     return "\n".join(out) + "\n"
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m experiments.bench_tests", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--top", type=int, default=20, help="slowest tests listed")
+    parser.add_argument("--top", type=int, default=20, help="slowest tests (and compiled functions) listed")
     parser.add_argument("pytest_args", nargs="*", help="passed to pytest (after --)")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory() as folder:

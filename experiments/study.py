@@ -128,6 +128,11 @@ VARIANTS: dict[str, Variant] = {
     # 5000 updates = 80k env steps): single checkpoints' evaluations differ by up to 1.8 after 50 steps, and the
     # mean of the last two checkpoints' parameters was ahead of the last at step 400 in the three runs of round 13.
     "ne_move_head_ema": Variant("cpu_no_entropy", ("move_head=true", "policy_ema=0.9998")),
+    # cpu_move_head (= ne_move_head_ema) with one change; its three seeds (round 14) are the control. The averaged
+    # policy's seeds agree to +- 0.1-0.3, so one seed each says something. After 50 steps the validation stops
+    # gaining from ~300k env steps on: buy a better optimum rather than more of the same.
+    "mh_lr_half": Variant("cpu_move_head", ("lr=1.25e-4",)),  # half the learning rate (less noise per update)
+    "mh_envs64": Variant("cpu_move_head", ("num_envs=64",)),  # twice the parallel envs, same replay ratio and updates
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)

@@ -29,3 +29,4 @@ def test_summary_sums_tests_and_their_compiles_per_file():
     assert text.index("| tests/a.py |") < text.index("| tests/b.py |")  # slowest file first
     assert "| tests/a.py::x | 4.0 | 2.5 |" in text and "| tests/b.py::z | 3.0 | 1.0 |" in text
     assert "tests/a.py::y |" not in text  # only the top 2 tests
+    assert "| jit(f) | 1 | 2.0 |" in text and "| jit(h) | 1 | 1.0 |" in text and "jit(g)" not in text

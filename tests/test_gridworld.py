@@ -71,6 +71,11 @@ def test_layouts_and_random_generator():
         gw.layout_bank(("maze",))
     with pytest.raises(ValueError, match="equal length"):
         gw.parse_layout("..\n...")
+    # The learner's env takes a layout as rows joined by '/' (`EnvConfig.layout`), e.g. from --set.
+    _, state = coverage_env(EnvConfig(kind="coverage", layout=".../.#./...")).reset(jax.random.key(0))
+    np.testing.assert_array_equal(state.obstacles, LAYOUT)
+    with pytest.raises(ValueError, match="equal length"):
+        coverage_env(EnvConfig(kind="coverage", layout="../..."))
 
 
 def test_coverage_env_compact_state_rebuilds_the_observation_exactly():

@@ -26,13 +26,14 @@ from agents.replay import sum_tree_set
 from agents.presets import get_config
 from mapping_jax import gridworld as gw
 
-SMALL = gw.parse_layout("\n".join([".....", ".#...", ".....", "...#.", "....."]))[None]  # (1, 5, 5)
+SMALL_LAYOUT = "...../.#.../...../...#./....."
+SMALL = gw.parse_layout(SMALL_LAYOUT.replace("/", "\n"))[None]  # (1, 5, 5)
 
 
 def small_config(*sets: str):
-    """The coverage preset shrunk to seconds: 4 envs, 20-iteration chunks, 30-step episodes."""
-    base = ["num_envs=4", "env_steps_per_update=4", "iterations_per_chunk=20", "learning_starts=32",
-            "buffer_size=800", "batch_size=16", "max_steps=30", "target_update_period=20",
+    """The coverage preset shrunk to seconds: the 5 x 5 layout, 4 envs, 20-iteration chunks, 30-step episodes."""
+    base = [f"layout={SMALL_LAYOUT}", "num_envs=4", "env_steps_per_update=4", "iterations_per_chunk=20",
+            "learning_starts=32", "buffer_size=800", "batch_size=16", "max_steps=30", "target_update_period=20",
             "decay_steps=400", "off_step=600", "total_env_steps=800", "lr=1e-3"]
     return apply_overrides(get_config("coverage"), base + list(sets))
 
@@ -234,8 +235,8 @@ def test_policy_ema_is_a_moving_average_that_training_does_not_read(trained, tmp
     assert policy_variables(ts)["params"] is ts.average_params and policy_variables(reference) is reference.variables
 
     run = tmp_path / "run"
-    train(apply_overrides(config, ["total_env_steps=80"]), run, resuming=False, progress=False)
-    state_shape = jax.eval_shape(make_train(config, coverage_env(config.env)).init, jax.random.PRNGKey(0))
+    train(config, run, resuming=False, progress=False)  # its env and programs are `fns`': nothing new to compile
+    state_shape = jax.eval_shape(fns.init, jax.random.PRNGKey(0))
     saved, _, _ = load_latest(run / "checkpoints", state_shape)
     _, _, policy = load_run(run)
     for a, b in zip(jax.tree.leaves(policy), jax.tree.leaves(policy_variables(saved)), strict=True):

@@ -271,7 +271,7 @@ def test_move_head_shares_its_weights_across_moves():
     moves = planar_moves(params)
     head = MoveHead(outputs=11)
     variables = head.init(jax.random.PRNGKey(1), features, view, poses, moves)
-    four = head.init(jax.random.PRNGKey(1), features, view, poses, moves[:4])
+    four = jax.eval_shape(lambda k: head.init(k, features, view, poses, moves[:4]), jax.random.PRNGKey(1))
     assert jax.tree.map(jnp.shape, variables) == jax.tree.map(jnp.shape, four)
     perm = np.array([3, 0, 7, 5, 1, 6, 2, 4])
     for key in (None, jax.random.PRNGKey(9)):
