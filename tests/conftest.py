@@ -9,7 +9,8 @@ import sys
 
 
 def fast_compile_flags(flags: tuple[str, ...] = ("--xla_backend_optimization_level=1",
-                                                 "--xla_cpu_use_fusion_emitters=false")) -> None:
+                                                 "--xla_cpu_use_fusion_emitters=false",
+                                                 "--xla_llvm_disable_expensive_passes=true")) -> None:
     """Add XLA CPU options that compile faster to XLA_FLAGS, before JAX starts.
 
     The suite's time is mostly XLA compiling small programs that then run
@@ -17,20 +18,24 @@ def fast_compile_flags(flags: tuple[str, ...] = ("--xla_backend_optimization_lev
     fusions emitted the older way cut its compile time by more than half
     (summed over tests, `python -m experiments.bench_tests`, one run each
     beside a training: 1133 s at XLA's defaults, 751 s at level 1, 497 s
-    with both), at about the same time to run. Subprocesses (CLI tests,
-    xdist workers, notebook kernels) inherit them. A flag already in XLA_FLAGS wins; XLA aborts on flags it does not
-    know, so a JAX started in a subprocess tries them first, and they are
-    left out if it fails.
+    with both), at about the same time to run. Skipping LLVM's expensive
+    passes saves another 5-8% of the compiling (test_env, test_views and a
+    learner test, twice each beside two trainings: 92 and 90 s against 97
+    and 98 s); level 0 would save 40% but ran the gridworld learning test
+    about 6x slower. Subprocesses (CLI tests, xdist workers, notebook
+    kernels) inherit them. A flag already in XLA_FLAGS wins; XLA aborts on
+    flags it does not know, so a JAX started in a subprocess tries them
+    first; if it fails, each alone, and only those it accepts are kept.
     """
     current = os.environ.get("XLA_FLAGS", "")
-    wanted = " ".join(flag for flag in flags if flag.split("=")[0] not in current)
+    wanted = [flag for flag in flags if flag.split("=")[0] not in current]
+    accepted = lambda trial: subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], capture_output=True,
+                                            env={**os.environ, "XLA_FLAGS": trial}).returncode == 0
     if not wanted:
         return
-    trial = f"{current} {wanted}".strip()
-    probe = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], capture_output=True,
-                           env={**os.environ, "XLA_FLAGS": trial})
-    if probe.returncode == 0:
-        os.environ["XLA_FLAGS"] = trial
+    if not accepted(" ".join([current, *wanted]).strip()):  # one of them is unknown here: keep those XLA knows
+        wanted = [flag for flag in wanted if accepted(f"{current} {flag}".strip())]
+    os.environ["XLA_FLAGS"] = " ".join([current, *wanted]).strip()
 
 
 fast_compile_flags()
