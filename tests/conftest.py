@@ -29,10 +29,10 @@ def fast_compile_flags(flags: tuple[str, ...] = ("--xla_backend_optimization_lev
     """
     current = os.environ.get("XLA_FLAGS", "")
     wanted = [flag for flag in flags if flag.split("=")[0] not in current]
-    accepted = lambda trial: subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], capture_output=True,
-                                            env={**os.environ, "XLA_FLAGS": trial}).returncode == 0
     if not wanted:
         return
+    accepted = lambda trial: subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], capture_output=True,
+                                            env={**os.environ, "XLA_FLAGS": trial}).returncode == 0
     if not accepted(" ".join([current, *wanted]).strip()):  # one of them is unknown here: keep those XLA knows
         wanted = [flag for flag in wanted if accepted(f"{current} {flag}".strip())]
     os.environ["XLA_FLAGS"] = " ".join([current, *wanted]).strip()
