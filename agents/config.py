@@ -32,6 +32,7 @@ import typing
 from typing import Any, Literal, Optional
 
 from agents.legacy import RENAMED, from_legacy
+from mapping_jax.gridworld import LAYOUTS
 from mapping_jax.types import EnvParams
 
 INF_OK = {"allow_inf": True}  # field metadata: math.inf is a meaningful value (e.g. entropy_divisor)
@@ -131,6 +132,8 @@ class EnvConfig(_Part):
             (self.max_steps is None or self.max_steps >= 1, f"max_steps must be >= 1 (None = preset), got {self.max_steps}"),
             (self.belief_clip > 0, f"belief_clip must be > 0, got {self.belief_clip}"),
             (self.generated_maps >= 0, f"generated_maps must be >= 0, got {self.generated_maps}"),
+            (self.layout == "random" or "/" in self.layout or self.layout in LAYOUTS,
+             f"layout must be 'random', one of {', '.join(LAYOUTS)} or rows joined by '/', got {self.layout!r}"),
         ]
 
     def params(self) -> EnvParams:

@@ -149,9 +149,10 @@ def test_all_problems_reported_at_once():
     assert all(name in str(info.value) for name in ("n_step", "gamma", "q_floor"))
     with pytest.raises(ValueError) as info:
         TrainConfig.from_dict({"optimiser": {"lr": -1.0, "policy_ema": 1.0}, "replay": {"n_step": 0},
-                               "schedule": {"bogus": 1}})
+                               "schedule": {"bogus": 1}, "env": {"layout": "tunel"}})
     text = str(info.value)
     assert "lr" in text and "n_step" in text and "bogus" in text and "policy_ema must be in (0, 1)" in text
+    assert "layout must be 'random', one of open, pillars" in text and "got 'tunel'" in text
 
 
 def test_old_flat_config_json_still_loads():
