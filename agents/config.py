@@ -115,7 +115,9 @@ class EnvConfig(_Part):
     preset: Literal["small", "large"] = "large"
     litter_divisor: float = 1.0  # l of eq. 26 (a divisor: R_L = new litter cells / l)
     entropy_divisor: float = dataclasses.field(default=25.0, metadata=INF_OK)  # h of eq. 27; inf = no entropy reward
-    max_steps: Optional[int] = None  # episode length; None = the preset's (400 large, 800 small; 100 coverage)
+    # training episode length; None = the preset's (400 large, 800 small; 100 coverage). Validation and evaluation
+    # always run the preset's length (`eval_params`).
+    max_steps: Optional[int] = None
     collision_free: bool = True  # forbid illegal actions, store them as terminal r = -1 (Figure 9)
     train_start: Literal["random", "centre"] = "random"
     generated_maps: int = 0  # mapping: maps of the learned generator added to the real training maps (maps.mixed_split)
@@ -153,8 +155,10 @@ class EnvConfig(_Part):
         return self.params() if self.kind == "mapping" else None
 
     def eval_params(self) -> EnvParams:
-        """Validation protocol (section 5): start at the map centre, collisions forbidden."""
-        return dataclasses.replace(self.params(), collision_mode="forbid", start="centre")
+        """Validation protocol (section 5): start at the map centre, collisions forbidden, the preset's episode
+        length whatever the training episodes' (`max_steps`)."""
+        return dataclasses.replace(self.params(), collision_mode="forbid", start="centre",
+                                   max_steps=EnvParams.preset(self.preset).max_steps)
 
 
 # The env each agent-centred view reads (the global view reads any).

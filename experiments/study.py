@@ -133,6 +133,12 @@ VARIANTS: dict[str, Variant] = {
     # gaining from ~300k env steps on: buy a better optimum rather than more of the same.
     "mh_lr_half": Variant("cpu_move_head", ("lr=1.25e-4",)),  # half the learning rate (less noise per update)
     "mh_envs64": Variant("cpu_move_head", ("num_envs=64",)),  # twice the parallel envs, same replay ratio and updates
+    # The deep residual torso (Figure 18) under the move head at the control's env steps (720k), not its wall-clock:
+    # 1.7x slower per env step, about 1.8 hours beside another run; round 12 measured it at equal wall-clock only.
+    "mh_deep": Variant("cpu_move_head", ("torso=deep",)),
+    # Training episodes of 200 steps instead of 400 (validation still runs 400): twice the share of transitions from
+    # the first 50 steps of an episode, where the move head is behind the look-ahead planners, and twice the maps.
+    "mh_ep200": Variant("cpu_move_head", ("max_steps=200",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)

@@ -48,7 +48,11 @@ def test_paper_presets_match_reference():
 
 def test_evaluation_env_follows_the_protocol():
     params = get_config("rainbow_large").env.eval_params()
-    assert params.start == "centre" and params.collision_mode == "forbid"
+    assert params.start == "centre" and params.collision_mode == "forbid" and params.max_steps == 400
+    short = get_config("cpu", env=dict(max_steps=200, collision_free=False)).env  # training episodes only
+    assert short.params().max_steps == 200 and short.params().collision_mode == "terminate"
+    assert short.eval_params().max_steps == 400 and short.eval_params().collision_mode == "forbid"
+    assert get_config("cpu", env=dict(preset="small", max_steps=300)).env.eval_params().max_steps == 800
 
 
 def test_overrides_parse_types_by_part_and_bare_names():

@@ -209,10 +209,12 @@ def test_a_chunk_as_one_lax_scan_equals_the_host_loop(dddqn):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
 
 
-def test_policy_ema_is_a_moving_average_that_training_does_not_read(trained, tmp_path):
+def test_policy_ema_is_a_moving_average_that_training_does_not_read(trained, tmp_path, monkeypatch):
     """optimiser.policy_ema = 0.9: after each learning block the average moves towards the online parameters by
     1 - 0.9^updates_per_iteration, the online parameters train exactly as without it, and a run directory's
-    saved policy is the average (`learner.policy_variables`)."""
+    saved policy and its validation use the average (`learner.policy_variables`). The gridworld has no
+    validation maps, so the run is handed a stand-in and `validate` records what it is given."""
+    import agents.runs
     from agents.checkpoint import load_latest
     from agents.runs import load_run, train
 
@@ -234,13 +236,26 @@ def test_policy_ema_is_a_moving_average_that_training_does_not_read(trained, tmp
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert policy_variables(ts)["params"] is ts.average_params and policy_variables(reference) is reference.variables
 
+    validated = []
+
+    def record_validation(config, apply_fn, variables, maps):
+        validated.append(host(variables))
+        row = dict(mean=0.0, percent=0.0)
+        return dict(after_50=row, end=row)
+
+    training_maps = agents.runs.training_maps
+    monkeypatch.setattr(agents.runs, "training_maps", lambda config: (training_maps(config)[0], "validation maps"))
+    monkeypatch.setattr("agents.evaluation.validate", record_validation)
     run = tmp_path / "run"
     train(config, run, resuming=False, progress=False)  # its env and programs are `fns`': nothing new to compile
     state_shape = jax.eval_shape(fns.init, jax.random.PRNGKey(0))
     saved, _, _ = load_latest(run / "checkpoints", state_shape)
     _, _, policy = load_run(run)
-    for a, b in zip(jax.tree.leaves(policy), jax.tree.leaves(policy_variables(saved)), strict=True):
+    assert len(validated) == 1  # the final validation (the small config validates nothing on the way)
+    for a, b, v in zip(jax.tree.leaves(policy), jax.tree.leaves(policy_variables(saved)), jax.tree.leaves(validated[0]),
+                       strict=True):
         np.testing.assert_array_equal(np.asarray(a), b)
+        np.testing.assert_array_equal(v, b)
     assert not np.array_equal(jax.tree.leaves(policy)[0], jax.tree.leaves(saved.variables)[0])
 
 
