@@ -139,6 +139,7 @@ VARIANTS: dict[str, Variant] = {
     # Training episodes of 200 steps instead of 400 (validation still runs 400): twice the share of transitions from
     # the first 50 steps of an episode, where the move head is behind the look-ahead planners, and twice the maps.
     "mh_ep200": Variant("cpu_move_head", ("max_steps=200",)),
+    "mh_ep300": Variant("cpu_move_head", ("max_steps=300",)),  # halfway: mh_ep200 found less at step 350 on the way
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
