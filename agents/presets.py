@@ -17,7 +17,8 @@ with that value map at every pose within two moves (`agents.views.pose_values`);
 `cpu_stack`, `cpu_pose` with gamma 0.95 and 150 generated training maps;
 `cpu_gamma90`, `cpu_stack` with gamma 0.9; `cpu_no_entropy`, `cpu_gamma90` rewarded
 for litter only (no entropy term); `cpu_move_head`, `cpu_no_entropy` with a move head shared by all
-moves and its parameters' moving average as the policy, the learning study's best; `tiny`
+moves and its parameters' moving average as the policy; `cpu_short_episodes`, `cpu_move_head` trained on
+200-step episodes, the learning study's best after 50 steps; `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -70,6 +71,7 @@ _CPU_VALUE_2H = _with(_CPU_VALUE, exploration=dict(decay_steps=960_000, off_step
 _CPU_STACK = _with(_CPU_POSE, env=dict(generated_maps=150), replay=dict(gamma=0.95))
 _CPU_GAMMA90 = _with(_CPU_STACK, replay=dict(gamma=0.9))
 _CPU_NO_ENTROPY = _with(_CPU_GAMMA90, env=dict(entropy_divisor=math.inf))
+_CPU_MOVE_HEAD = _with(_CPU_NO_ENTROPY, network=dict(move_head=True), optimiser=dict(policy_ema=0.9998))
 
 PRESETS: dict[str, TrainConfig] = {
     # Section 5.1: DDDQN on the small map, l = 10, h = 100, Adam 1e-7, 800 steps, exploration never off.
@@ -119,7 +121,11 @@ PRESETS: dict[str, TrainConfig] = {
     # cpu_no_entropy plus a per-move advantage term whose weights all moves share (networks.MoveHead), validated
     # and saved as the moving average of its parameters (optimiser.policy_ema, mean age 5000 updates): the study's
     # ne_move_head_ema, the best 3-seed mean so far (results/study.md, round 14).
-    "cpu_move_head": _with(_CPU_NO_ENTROPY, network=dict(move_head=True), optimiser=dict(policy_ema=0.9998)),
+    "cpu_move_head": _CPU_MOVE_HEAD,
+    # cpu_move_head trained on episodes of 200 steps (validation still plays 400): twice the share of episode
+    # beginnings in the replay. The study's mh_ep200 (round 16): more litter over the first ~200 steps, a little
+    # less from step 300 on; the first 3-seed mean with >= 30 items after 50 steps.
+    "cpu_short_episodes": _with(_CPU_MOVE_HEAD, env=dict(max_steps=200)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),
