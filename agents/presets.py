@@ -120,7 +120,7 @@ PRESETS: dict[str, TrainConfig] = {
     "cpu_no_entropy": _CPU_NO_ENTROPY,
     # cpu_no_entropy plus a per-move advantage term whose weights all moves share (networks.MoveHead), validated
     # and saved as the moving average of its parameters (optimiser.policy_ema, mean age 5000 updates): the study's
-    # ne_move_head_ema, the best 3-seed mean so far (results/study.md, round 14).
+    # ne_move_head_ema, the best 3-seed mean from step 300 on (results/study.md, round 14).
     "cpu_move_head": _CPU_MOVE_HEAD,
     # cpu_move_head trained on episodes of 200 steps (validation still plays 400): twice the share of episode
     # beginnings in the replay. The study's mh_ep200 (round 16): more litter over the first ~200 steps, a little
