@@ -118,6 +118,10 @@ class EnvConfig(_Part):
     # training episode length; None = the preset's (400 large, 800 small; 100 coverage). Validation and evaluation
     # always run the preset's length (`eval_params`).
     max_steps: Optional[int] = None
+    # mixed training lengths: with probability short_fraction (drawn at each reset) an episode is truncated after
+    # short_steps steps instead (`agents.envs.with_short_episodes`); None = every episode max_steps long
+    short_steps: Optional[int] = None
+    short_fraction: float = 0.5
     collision_free: bool = True  # forbid illegal actions, store them as terminal r = -1 (Figure 9)
     train_start: Literal["random", "centre"] = "random"
     generated_maps: int = 0  # mapping: maps of the learned generator added to the real training maps (maps.mixed_split)
@@ -132,11 +136,21 @@ class EnvConfig(_Part):
             (self.litter_divisor > 0, f"litter_divisor must be > 0, got {self.litter_divisor}"),
             (self.entropy_divisor > 0, f"entropy_divisor must be > 0 (inf = no entropy reward), got {self.entropy_divisor}"),
             (self.max_steps is None or self.max_steps >= 1, f"max_steps must be >= 1 (None = preset), got {self.max_steps}"),
+            (self.short_steps is None or self.short_steps >= 1, f"short_steps must be >= 1 (None = off), got {self.short_steps}"),
+            (self.short_steps is None or self.short_steps < self.horizon(),
+             f"short_steps must be < the training episode length {self.horizon()}, got {self.short_steps}"),
+            (0 < self.short_fraction <= 1, f"short_fraction must be in (0, 1], got {self.short_fraction}"),
             (self.belief_clip > 0, f"belief_clip must be > 0, got {self.belief_clip}"),
             (self.generated_maps >= 0, f"generated_maps must be >= 0, got {self.generated_maps}"),
             (self.layout == "random" or "/" in self.layout or self.layout in LAYOUTS,
              f"layout must be 'random', one of {', '.join(LAYOUTS)} or rows joined by '/', got {self.layout!r}"),
         ]
+
+    def horizon(self) -> int:
+        """The training episode length: max_steps, or the preset's (100 on the coverage gridworld)."""
+        if self.max_steps is not None:
+            return self.max_steps
+        return 100 if self.kind == "coverage" else EnvParams.preset(self.preset).max_steps
 
     def params(self) -> EnvParams:
         """The mapping env's EnvParams: the preset with these rewards, horizon and collision mode."""

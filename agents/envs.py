@@ -35,7 +35,7 @@ class LearnerEnv(NamedTuple):
     num_actions: int
     collision_penalty: float  # reward of a stored illegal transition (Figure 9)
     initial_entropy: float  # H of a fresh episode: eq. 30's theta0 default (eps = 1 at the start)
-    max_steps: int  # horizon: a state's `step` field counts its episode's steps, truncated at max_steps
+    max_steps: int  # horizon: an episode is truncated when its state's `step` count reaches max_steps
     episode_metrics: tuple[str, ...]  # info values reported at the end of each episode
     reset: Callable[[Array], tuple[Array, Any]]  # key -> (obs, state)
     step: Callable[[Array, Any, Array], tuple]  # (key, state, action) -> (obs, state, reward, terminated, truncated, info)
@@ -52,8 +52,39 @@ def make_env(config: EnvConfig, maps: Any = None) -> LearnerEnv:
     if config.kind == "mapping":
         if maps is None:
             raise ValueError("the mapping env needs training maps (a MapBank)")
-        return mapping_env(config, maps)
-    return coverage_env(config, maps)
+        env = mapping_env(config, maps)
+    else:
+        env = coverage_env(config, maps)
+    if config.short_steps is not None:
+        env = with_short_episodes(env, config.short_steps, config.short_fraction)
+    return env
+
+
+def with_short_episodes(env: LearnerEnv, steps: int, fraction: float) -> LearnerEnv:
+    """`env` whose episodes are truncated after `steps` steps with probability `fraction` (drawn at each reset),
+    else after `env.max_steps`.
+
+    A short episode starts its `step` count at `max_steps - steps`, so the env's own time-out cuts it; no
+    observation reads the count. Truncation is not terminal, so the learner bootstraps across it as at max_steps.
+    """
+    if not 1 <= steps < env.max_steps:
+        raise ValueError(f"short episodes must be 1..{env.max_steps - 1} steps long, got {steps}")
+    offset = env.max_steps - steps
+
+    def shorten(key, state, fresh):
+        short = fresh & jax.random.bernoulli(key, fraction)
+        return state.replace(step=jnp.where(short, state.step + offset, state.step).astype(state.step.dtype))
+
+    def reset(key):
+        key, key_length = jax.random.split(key)
+        obs, state = env.reset(key)
+        return obs, shorten(key_length, state, True)
+
+    def step(key, state, action):
+        obs, state, reward, terminated, truncated, info = env.step(key, state, action)
+        return obs, shorten(jax.random.fold_in(key, 1), state, terminated | truncated), reward, terminated, truncated, info
+
+    return env._replace(reset=reset, step=step)
 
 
 # ---------------------------------------------------------------------------
@@ -168,7 +199,7 @@ def coverage_env(config: EnvConfig, layouts: Any = None) -> LearnerEnv:
         else:
             layouts = gw.layout_bank((config.layout,))
     bank = jnp.asarray(layouts, bool)
-    params = gw.GridParams(max_steps=100 if config.max_steps is None else config.max_steps,
+    params = gw.GridParams(max_steps=config.horizon(),
                            collision_mode="forbid" if config.collision_free else "terminate")
 
     def compact(state) -> CoverageRecord:

@@ -140,6 +140,11 @@ VARIANTS: dict[str, Variant] = {
     # the first 50 steps of an episode, where the move head is behind the look-ahead planners, and twice the maps.
     "mh_ep200": Variant("cpu_move_head", ("max_steps=200",)),
     "mh_ep300": Variant("cpu_move_head", ("max_steps=300",)),  # halfway: mh_ep200 found less at step 350 on the way
+    # Both ends at once (EnvConfig.short_steps): each episode is drawn short or 400 steps long at its reset, the mix
+    # chosen so the mean length is mh_ep200's 200 (its share of early-episode transitions); the long third or three
+    # sevenths keep late-episode states (mh_ep200 never sees step 200 on and lost 0.5 at step 350).
+    "mh_mix100": Variant("cpu_move_head", ("short_steps=100", "short_fraction=0.6667")),
+    "mh_mix50": Variant("cpu_move_head", ("short_steps=50", "short_fraction=0.5714")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from agents.config import EnvConfig
-from agents.envs import coverage_env, mapping_env
+from agents.envs import coverage_env, make_env, mapping_env
 from mapping_jax import gridworld as gw
 
 UP, DOWN, LEFT, RIGHT = range(4)
@@ -106,3 +108,36 @@ def test_mapping_env_compact_state_rebuilds_the_observation(dtype, atol):
     np.testing.assert_array_equal(rebuilt[..., [0, 3, 4]], expected[..., [0, 3, 4]])  # heights and pose: exact
     np.testing.assert_allclose(rebuilt[..., 1:3], expected[..., 1:3], atol=atol)  # belief channels: quantised
     assert float(np.abs(expected[..., 1]).max()) > 0.1  # something was measured
+
+
+@pytest.mark.parametrize("fraction", [0.5, 1.0])
+def test_short_episodes_are_truncated_after_short_steps_with_the_given_probability(fraction):
+    """`EnvConfig.short_steps`: each episode (drawn at its reset) lasts short_steps with probability short_fraction,
+    else max_steps; the cut is a truncation, and the observation does not see the shifted step count."""
+    config = EnvConfig(kind="coverage", layout="random", collision_free=True, max_steps=12, short_steps=3,
+                       short_fraction=fraction)
+    env = make_env(config)
+    num_envs, steps = 128, 60
+    obs, state = jax.vmap(env.reset)(jax.random.split(jax.random.key(0), num_envs))
+
+    def one(carry, key):
+        state, length = carry
+        action = jax.random.randint(key, (num_envs,), 0, env.num_actions)
+        obs, state, _, terminated, truncated, info = jax.vmap(env.step)(jax.random.split(key, num_envs), state, action)
+        done = terminated | truncated
+        unshifted = jax.vmap(env.observe)(state.replace(step=jnp.zeros_like(state.step)))
+        return (state, jnp.where(done, 0, length + 1)), (length + 1, done, terminated, state.step, obs, unshifted)
+
+    keys = jax.random.split(jax.random.key(1), steps)
+    _, (length, done, terminated, start, seen, unshifted) = jax.jit(
+        lambda s: jax.lax.scan(one, (s, jnp.zeros(num_envs, jnp.int32)), keys))(state)
+    lengths = np.asarray(length)[np.asarray(done)]
+    assert not np.asarray(terminated).any() and lengths.size > 150
+    assert set(lengths.tolist()) <= {3, 12}
+    starts = np.asarray(start)[np.asarray(done)]  # a new episode's step count: 0 (long) or 12 - 3 (short)
+    assert set(starts.tolist()) <= {0, 9} and abs(np.mean(starts == 9) - fraction) < 0.06, np.mean(starts == 9)
+    np.testing.assert_array_equal(np.asarray(seen), np.asarray(unshifted))
+    with pytest.raises(ValueError, match="short_steps must be < the training episode length 12"):
+        EnvConfig(kind="coverage", max_steps=12, short_steps=12)
+    with pytest.raises(ValueError, match="short_fraction must be in"):
+        EnvConfig(short_steps=200, short_fraction=0.0)
