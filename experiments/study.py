@@ -145,6 +145,9 @@ VARIANTS: dict[str, Variant] = {
     # sevenths keep late-episode states (mh_ep200 never sees step 200 on and lost 0.5 at step 350).
     "mh_mix100": Variant("cpu_move_head", ("short_steps=100", "short_fraction=0.6667")),
     "mh_mix50": Variant("cpu_move_head", ("short_steps=50", "short_fraction=0.5714")),
+    # The deep torso (mh_deep: behind the best planner at the fewest steps, ahead of it over 143-349) on mh_ep200's
+    # 200-step episodes (ahead early).
+    "mh_deep_ep200": Variant("cpu_move_head", ("torso=deep", "max_steps=200")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
