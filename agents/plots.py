@@ -75,11 +75,15 @@ def plot_litter_panels(curves: Mapping[str, np.ndarray], path: str | Path, total
 
 def plot_litter_overlay(curves: Mapping[str, np.ndarray], path: str | Path, total: int | None = 63) -> Path:
     """Several agents' mean litter found and min-max bands in one axes."""
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    many = len(curves) > 8  # then the legend goes beside the axes, where it hides no curve
+    fig, ax = plt.subplots(figsize=(10.4, 5.2) if many else (6.4, 4.2))
     for i, (name, values) in enumerate(curves.items()):  # the colour cycle has 10 colours: then a new line style
         plot_band(ax, values, label=name, ls=("-", "--", ":")[i // 10 % 3])
     _litter_axes(ax, total, max(v.shape[1] for v in curves.values()) - 1)
-    ax.legend(loc="lower right", fontsize=8)  # the curves rise from the lower left: keep their start in view
+    if many:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
+    else:
+        ax.legend(loc="lower right", fontsize=8)  # the curves rise from the lower left: keep their start in view
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

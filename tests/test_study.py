@@ -235,7 +235,7 @@ def test_an_earlier_reports_learners_join_the_table_without_their_runs(tmp_path,
 
 
 def test_overlay_curves_past_the_ten_colours_get_a_new_line_style(tmp_path, monkeypatch):
-    """The 11th curve would repeat the 1st one's colour: it is dashed instead."""
+    """The 11th curve would repeat the 1st one's colour: it is dashed instead; many curves' legend goes outside."""
     from agents import plots
 
     figures = []
@@ -246,3 +246,11 @@ def test_overlay_curves_past_the_ten_colours_get_a_new_line_style(tmp_path, monk
     styles = [(line.get_color(), line.get_linestyle()) for line in lines]
     assert [s for _, s in styles] == ["-"] * 10 + ["--"] * 2
     assert len(set(styles)) == 12  # every curve can be told apart
+    # a dozen labels would cover the curves: the legend sits right of the axes (the figure widens for it)
+    figure = figures[0]
+    figure.canvas.draw()
+    legend, axes = figure.axes[0].get_legend().get_window_extent(), figure.axes[0].get_window_extent()
+    assert legend.x0 > axes.x1 and figure.get_size_inches()[0] > 10
+    plots.plot_litter_overlay(dict(list(curves.items())[:3]), tmp_path / "few.png")
+    legend, axes = figures[1].axes[0].get_legend().get_window_extent(), figures[1].axes[0].get_window_extent()
+    assert axes.x0 < legend.x0 < legend.x1 < axes.x1  # a few: inside, lower right
