@@ -18,7 +18,8 @@ with that value map at every pose within two moves (`agents.views.pose_values`);
 `cpu_gamma90`, `cpu_stack` with gamma 0.9; `cpu_no_entropy`, `cpu_gamma90` rewarded
 for litter only (no entropy term); `cpu_move_head`, `cpu_no_entropy` with a move head shared by all
 moves and its parameters' moving average as the policy; `cpu_short_episodes`, `cpu_move_head` trained on
-200-step episodes, the learning study's best after 50 steps; `tiny`
+200-step episodes, the learning study's best after 50 steps; `cpu_deep`, `cpu_move_head` with the deep
+torso; `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -126,6 +127,9 @@ PRESETS: dict[str, TrainConfig] = {
     # beginnings in the replay. The study's mh_ep200 (round 16): more litter over the first ~200 steps, a little
     # less from step 300 on; the first 3-seed mean with >= 30 items after 50 steps.
     "cpu_short_episodes": _with(_CPU_MOVE_HEAD, env=dict(max_steps=200)),
+    # cpu_move_head with the deep residual torso of Figure 18 on the same 720k env steps (1.7x the compute per env
+    # step): the study's mh_deep (rounds 17-18), behind or level with some planner at the fewest of the steps 25-400.
+    "cpu_deep": _with(_CPU_MOVE_HEAD, network=dict(torso="deep")),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

@@ -11,6 +11,8 @@ import re
 from pathlib import Path
 from typing import Any, Sequence
 
+import numpy as np
+
 from agents.evaluation import EARLY_STEP, Results
 
 
@@ -50,6 +52,13 @@ def write_curves_csv(results: Results, path: Path) -> None:
         cells = [str(t)] + [f"{v:.4f}" for v in stats[1:]] + [str(int(v)) for v in found[:, t]]
         rows.append(",".join(cells))
     path.write_text("\n".join(rows) + "\n")
+
+
+def read_curves_csv(path: Path) -> np.ndarray:
+    """The litter found per episode and step, (episodes, T + 1) int, of a `write_curves_csv` file."""
+    lines = path.read_text().splitlines()
+    first = lines[0].split(",").index("litter_ep0")
+    return np.array([[int(v) for v in line.split(",")[first:]] for line in lines[1:]]).T
 
 
 def write_report(

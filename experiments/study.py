@@ -26,7 +26,9 @@ equal wall-clock too), then the lawn mower, greedy information gain and the
 planner at horizons 2, 3 and 4 on the same maps, litter and noise
 (`OUT/baselines.json`, evaluated once: about 33 CPU-minutes and 10 GB of
 memory, most of it the horizon-4 planner's 4,096 paths per step); where each variant's mean curve is behind each
-baseline's, every step from 25 to 400 (the issue's criterion); and
+baseline's, every step from 25 to 400 (the issue's criterion), and where that gap is more than two standard errors
+of the per-map gap (each run's curve on each of the 40 maps is cached as `per_map`; baselines read theirs from
+`baselines.json` or from the curves_<agent>.csv beside a `--planners` record, where they have one); and
 `OUT/study.png`: every variant's mean curve with its min-max band over seeds,
 and the baselines' mean curves; the curves behind the plot (litter found at
 steps 0..400, one list per seed) in `OUT/study_curves.json`.
@@ -244,13 +246,16 @@ BASELINES = ("lawnmower", "greedy", "planner", "planner:3", "planner:4")  # the 
 
 
 def _litter(results) -> dict:
-    """The mean litter found after each of STEPS and the mean curve over steps 0..T."""
-    return dict(litter={str(t): results.row(t)["mean"] for t in STEPS},
-                curve=results.litter_found.mean(axis=0).round(4).tolist())
+    """The mean litter found after each of STEPS, the mean curve over steps 0..T and each episode's curve
+    (`per_map`, (40, T + 1): episode i is validation map i, the same litter and noise for every agent)."""
+    found = np.asarray(results.litter_found)
+    return dict(litter={str(t): results.row(t)["mean"] for t in STEPS}, curve=found.mean(axis=0).round(4).tolist(),
+                per_map=found.round().astype(int).tolist())
 
 
 def run_curve(path: Path) -> dict:
-    """Litter-found statistics of a run's final policy (cached in study_eval.json)."""
+    """Litter-found statistics of a run's final policy (`_litter`, cached in study_eval.json; a cache from before
+    `per_map` was kept is used as it is: delete it to evaluate again and get the standard errors)."""
     cache = path / "study_eval.json"
     if cache.exists() and "curve" in json.loads(cache.read_text()):
         return json.loads(cache.read_text())
@@ -315,17 +320,25 @@ def _spans(steps: np.ndarray) -> str:
     return ", ".join(f"{a}" if a == b else f"{a}–{b}" for a, b in zip(starts, ends))
 
 
-def comparison(curve, baseline, first: int = 25) -> str:
+def comparison(curve, baseline, first: int = 25, map_gaps=None) -> str:
     """Where the mean curve `curve` (T + 1,) is behind `baseline` (T + 1,) at the steps first..T.
 
     'ahead at every step 25–400 (by ≥ 1.2)' or 'behind at 25–48, 52–142 (by ≤ 1.4, at step 34)'; a tie counts
-    as behind."""
+    as behind. With `map_gaps` (maps, T + 1), the learner's minus the baseline's litter on each map (the same
+    maps, litter and noise), the steps where the mean gap is more than two standard errors of it below zero
+    follow: '...; over 2 s.e. at 30–33' or '...; over 2 s.e. nowhere'."""
     steps = np.arange(first, len(curve))
     gap = np.asarray(curve, np.float64)[first:] - np.asarray(baseline, np.float64)[first:]
     if np.all(gap > 0):
         return f"ahead at every step {first}–{steps[-1]} (by ≥ {gap.min():.1f})"
     worst = int(np.argmin(gap))
-    return f"behind at {_spans(steps[gap <= 0])} (by ≤ {abs(gap[worst]):.1f}, at step {steps[worst]})"
+    text = f"behind at {_spans(steps[gap <= 0])} (by ≤ {abs(gap[worst]):.1f}, at step {steps[worst]}"
+    if map_gaps is None:
+        return text + ")"
+    map_gaps = np.asarray(map_gaps, np.float64)[:, first:]
+    se = map_gaps.std(axis=0, ddof=1) / np.sqrt(len(map_gaps))
+    clear = steps[map_gaps.mean(axis=0) + 2 * se < 0]
+    return text + f"; over 2 s.e. {'at ' + _spans(clear) if len(clear) else 'nowhere'})"
 
 
 def ppo_runs(paths: list[Path]) -> dict[str, dict]:
@@ -343,15 +356,19 @@ def ppo_runs(paths: list[Path]) -> dict[str, dict]:
 
 
 def evaluated_agents(paths: list[Path]) -> dict[str, dict]:
-    """{"<agent> (<overrides>)": {litter: {step: mean}, curve}} of `experiments.evaluate` records (metrics.json)."""
+    """{"<agent> (<overrides>)": {litter: {step: mean}, curve, per_map}} of `experiments.evaluate` records
+    (metrics.json; per_map from the curves_<agent>.csv beside it, where there is one)."""
+    from agents.reports import read_curves_csv, safe_name
+
     found = {}
-    for path in paths:
-        record = json.loads(Path(path).read_text())
+    for path in map(Path, paths):
+        record = json.loads(path.read_text())
         overrides = ", ".join(f"{k}={v}" for k, v in record["config"].get("overrides", {}).items())
         for agent, result in record["agents"].items():
-            curve = result["curve_mean"]
+            curve, csv = result["curve_mean"], path.parent / f"curves_{safe_name(agent)}.csv"
             found[f"{agent} ({overrides})" if overrides else agent] = dict(
-                litter={str(t): curve[t] for t in STEPS}, curve=curve)
+                litter={str(t): curve[t] for t in STEPS}, curve=curve,
+                **(dict(per_map=read_curves_csv(csv).tolist()) if csv.exists() else {}))
     return found
 
 
@@ -374,7 +391,7 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
     header = ("| variant | overrides | seeds | " + " | ".join(f"@{t}" for t in STEPS)
               + " | env steps | updates | train min |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
-    curves, first_run = {}, None
+    curves, per_map, first_run = {}, {}, None  # per_map: (runs, maps, T + 1) where every run has it
     for variant in variants:
         paths = [run_dir(out, variant, s) for s in seeds if finished(run_dir(out, variant, s))]
         runs = [run_curve(path) for path in paths]
@@ -382,6 +399,8 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
             continue
         first_run = first_run or paths[0]
         curves[f"{variant} ({len(runs)} seeds)"] = np.array([r["curve"] for r in runs])
+        if all("per_map" in r for r in runs):
+            per_map[f"{variant} ({len(runs)} seeds)"] = np.array([r["per_map"] for r in runs])
         cells = [_mean_std([r["litter"][str(t)] for r in runs]) for t in STEPS]
         mean = lambda key: np.mean([r[key] for r in runs])
         lines.append(f"| {variant} | {overrides(variant)} | {len(runs)} | "
@@ -401,30 +420,37 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
         cells = " | ".join(f"{record['litter'][str(t)]:.1f}" for t in STEPS)
         lines.append(f"| (baseline) {name} | – | – | {cells} | – | – | – |")
         curves[name] = np.array([record["curve"]])
+        if "per_map" in record:
+            per_map[name] = np.array([record["per_map"]])
     out.mkdir(parents=True, exist_ok=True)
     if curves:
         from agents.plots import plot_litter_overlay
 
         plot_litter_overlay(curves, out / "study.png")
         (out / "study_curves.json").write_text(json.dumps({name: c.round(3).tolist() for name, c in curves.items()}))
-    text = ("\n".join(lines) + "\n\n" + baseline_table(curves, list(references))
+    text = ("\n".join(lines) + "\n\n" + baseline_table(curves, list(references), per_map)
             + validation_table(out, variants, seeds))
     (out / "study.md").write_text(text)
     return text
 
 
-def baseline_table(curves: dict[str, np.ndarray], baselines: list[str]) -> str:
+def baseline_table(curves: dict[str, np.ndarray], baselines: list[str], per_map: dict | None = None) -> str:
     """Each learner's mean curve against each baseline's (`baselines`, names in `curves`) at every step from 25
-    (`comparison`)."""
+    (`comparison`); where both have `per_map` curves (runs, maps, T + 1), with the steps where the learner's
+    seed-mean is behind by more than two standard errors of the per-map gap."""
     learners = [name for name in curves if name not in baselines]
-    present = [name for name in baselines if name in curves]
+    present, per_map = [name for name in baselines if name in curves], per_map or {}
     if not learners or not present:
         return ""
     lines = ["| mean curve | " + " | ".join(present) + " |", "|" + "---|" * (len(present) + 1)]
     for name in learners:
         mean = curves[name].mean(axis=0)
-        lines.append(f"| {name} | " + " | ".join(comparison(mean, curves[b][0]) for b in present) + " |")
-    return "Against the baselines, every step from 25 to 400:\n\n" + "\n".join(lines) + "\n\n"
+        gaps = {b: per_map[name].mean(axis=0) - per_map[b][0] for b in present
+                if name in per_map and b in per_map and per_map[name].shape[1:] == per_map[b].shape[1:]}
+        lines.append(f"| {name} | " + " | ".join(comparison(mean, curves[b][0], map_gaps=gaps.get(b))
+                                                 for b in present) + " |")
+    return ("Against the baselines, every step from 25 to 400 (s.e.: the standard error of the mean over maps of the"
+            " learner's seed-mean minus the baseline's litter found on each map):\n\n" + "\n".join(lines) + "\n\n")
 
 
 def validation_table(out: Path, variants: list[str], seeds: list[int]) -> str:

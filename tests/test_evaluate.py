@@ -11,7 +11,7 @@ import pytest
 
 from agents.policies import lawn_mower, random_policy
 from agents import evaluation as ev
-from agents.reports import table
+from agents.reports import read_curves_csv, table
 from experiments import evaluate as cli
 from mapping_jax.env import init_state, step
 from mapping_jax.litter import place_litter
@@ -150,6 +150,8 @@ def test_cli_writes_metrics_csv_and_plots(tmp_path):
     assert len(stored["agents"]["random"]["litter_found_end"]) == 2
     csv = (out / "curves_lawnmower.csv").read_text().splitlines()
     assert csv[0].startswith("step,litter_mean") and len(csv) == 1 + 7
+    found = read_curves_csv(out / "curves_lawnmower.csv")  # the file read back: (episodes, steps + 1)
+    assert found.shape == (2, 7) and found[:, -1].tolist() == stored["agents"]["lawnmower"]["litter_found_end"]
     for name in ("litter_vs_steps.png", "litter_vs_steps_compare.png", "trajectory_random.png",
                  "voxels_lawnmower.png", "episode_random.gif", "table.txt"):
         assert (out / name).stat().st_size > 0, name

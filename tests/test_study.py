@@ -154,17 +154,24 @@ def test_report_adds_the_agents_of_evaluate_records_as_baselines(tmp_path):
     path.mkdir()
     (path / "final_eval.json").write_text("{}")
     (path / "study_eval.json").write_text(json.dumps(dict(env_steps=1, updates=1, minutes=1.0, curve=curve(40.0),
-                                                          litter={str(t): curve(40.0)[t] for t in study.STEPS})))
+                                                          litter={str(t): curve(40.0)[t] for t in study.STEPS},
+                                                          per_map=[[round(c) for c in curve(40.0)]] * 2)))
     (tmp_path / "baselines.json").write_text(json.dumps(
         {name: dict(litter={str(t): 1.0 for t in study.STEPS}, curve=curve(10.0)) for name in study.BASELINES}))
     metrics = tmp_path / "metrics.json"
     metrics.write_text(json.dumps(dict(config=dict(overrides={"entropy_divisor": float("inf")}), agents={
         "planner:4": dict(curve_mean=curve(80.0)), "greedy": dict(curve_mean=curve(20.0))})))
+    (tmp_path / "curves_planner_4.csv").write_text(  # its two episodes' curves (agents.reports.write_curves_csv)
+        "step,litter_mean,litter_std,litter_min,litter_max,false_positives_mean,entropy_mean,discovered_mean,"
+        "litter_ep0,litter_ep1\n"
+        + "".join(f"{t},0,0,0,0,0,0,0,{round(c)},{round(c)}\n" for t, c in enumerate(curve(80.0))))
     text = study.report(tmp_path, ["cpu_value"], [0], planners=[metrics])
     assert "| (baseline) planner:4 (entropy_divisor=inf) | – | – | 5.0 | 10.0 |" in text
     table = text.split("Against the baselines")[1]
     assert "planner:4 (entropy_divisor=inf) |" in table.splitlines()[2]  # a column of its own
-    assert "behind at 25–400 (by ≤ 40.0, at step 400) | ahead at every step 25–400 (by ≥ 1.2) |" in table
+    # the same gap on both maps: no spread, so over 2 s.e. wherever behind
+    assert ("behind at 25–400 (by ≤ 40.0, at step 400; over 2 s.e. at 25–400) | ahead at every step 25–400 (by ≥ 1.2) |"
+            in table)
     assert set(study.earlier_curves(tmp_path / "study_curves.json")) == {"cpu_value (1 seeds)"}
     with pytest.raises(SystemExit):
         study.main(["--out", str(tmp_path), "--variants", "cpu_value", "--report", "--planners", "nope.json"])
@@ -188,6 +195,20 @@ def test_comparison_names_the_steps_behind_and_the_largest_gap():
     assert study.comparison(baseline + 0.25, baseline) == "ahead at every step 25–400 (by ≥ 0.2)"
     learner[:25] = -10.0  # before the first step counted: ignored
     assert study.comparison(learner, baseline, first=41) == "behind at 100 (by ≤ 0.0, at step 100)"
+
+
+def test_comparison_says_where_the_gap_is_over_two_standard_errors_of_the_per_map_gap():
+    """Four maps: at 30..40 each is 1 behind (s.e. 0: over 2 s.e.); at 100 they split -3 / +2 (mean -0.5, s.e.
+    sqrt(25 / 3) / 2 = 1.44: within); elsewhere 1 ahead."""
+    baseline = np.arange(401, dtype=float)
+    gaps = np.ones((4, 401))
+    gaps[:, 30:41] = -1.0
+    gaps[:, 100] = [-3.0, 2.0, -3.0, 2.0]
+    learner = baseline + gaps.mean(axis=0)
+    assert (study.comparison(learner, baseline, map_gaps=gaps)
+            == "behind at 30–40, 100 (by ≤ 1.0, at step 30; over 2 s.e. at 30–40)")
+    assert (study.comparison(learner, baseline, first=41, map_gaps=gaps)
+            == "behind at 100 (by ≤ 0.5, at step 100; over 2 s.e. nowhere)")
 
 
 def test_baseline_cache_is_topped_up_with_the_baselines_it_lacks(tmp_path, monkeypatch):
