@@ -247,7 +247,7 @@ BASELINES = ("lawnmower", "greedy", "planner", "planner:3", "planner:4")  # the 
 
 def _litter(results) -> dict:
     """The mean litter found after each of STEPS, the mean curve over steps 0..T and each episode's curve
-    (`per_map`, (40, T + 1): episode i is validation map i, the same litter and noise for every agent)."""
+    (`per_map`, (episodes, T + 1): episode i is validation map i, the same litter and noise for every agent)."""
     found = np.asarray(results.litter_found)
     return dict(litter={str(t): results.row(t)["mean"] for t in STEPS}, curve=found.mean(axis=0).round(4).tolist(),
                 per_map=found.round().astype(int).tolist())
