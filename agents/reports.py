@@ -102,3 +102,51 @@ def write_report(
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     (out / "table.txt").write_text(table(results) + "\n")
     return metrics
+
+
+# ---- a learner's curve against a baseline's -------------------------------------------------------------
+def _spans(steps: np.ndarray) -> str:
+    """'25–48, 52–142' for the sorted steps [25, 26, ..., 48, 52, ...]."""
+    breaks = np.flatnonzero(np.diff(steps) > 1)
+    starts, ends = steps[np.r_[0, breaks + 1]], steps[np.r_[breaks, len(steps) - 1]]
+    return ", ".join(f"{a}" if a == b else f"{a}–{b}" for a, b in zip(starts, ends))
+
+
+def comparison(curve, baseline, first: int = 25, map_gaps=None) -> str:
+    """Where the mean curve `curve` (T + 1,) is behind `baseline` (T + 1,) at the steps first..T.
+
+    'ahead at every step 25–400 (by ≥ 1.2)' or 'behind at 25–48, 52–142 (by ≤ 1.4, at step 34)'; a tie counts
+    as behind. With `map_gaps` (maps, T + 1), the learner's minus the baseline's litter on each map (the same
+    maps, litter and noise), the steps where the mean gap is more than two standard errors of it below zero
+    follow: '...; over 2 s.e. at 30–33' or '...; over 2 s.e. nowhere'."""
+    steps = np.arange(first, len(curve))
+    gap = np.asarray(curve, np.float64)[first:] - np.asarray(baseline, np.float64)[first:]
+    if np.all(gap > 0):
+        return f"ahead at every step {first}–{steps[-1]} (by ≥ {gap.min():.1f})"
+    worst = int(np.argmin(gap))
+    text = f"behind at {_spans(steps[gap <= 0])} (by ≤ {abs(gap[worst]):.1f}, at step {steps[worst]}"
+    if map_gaps is None:
+        return text + ")"
+    map_gaps = np.asarray(map_gaps, np.float64)[:, first:]
+    se = map_gaps.std(axis=0, ddof=1) / np.sqrt(len(map_gaps))
+    clear = steps[map_gaps.mean(axis=0) + 2 * se < 0]
+    return text + f"; over 2 s.e. {'at ' + _spans(clear) if len(clear) else 'nowhere'})"
+
+
+def baseline_table(curves: dict[str, np.ndarray], baselines: list[str], per_map: dict | None = None) -> str:
+    """Each learner's mean curve against each baseline's (`baselines`, names in `curves`) at every step from 25
+    (`comparison`); where both have `per_map` curves (runs, maps, T + 1), with the steps where the learner's
+    seed-mean is behind by more than two standard errors of the per-map gap."""
+    learners = [name for name in curves if name not in baselines]
+    present, per_map = [name for name in baselines if name in curves], per_map or {}
+    if not learners or not present:
+        return ""
+    lines = ["| mean curve | " + " | ".join(present) + " |", "|" + "---|" * (len(present) + 1)]
+    for name in learners:
+        mean = curves[name].mean(axis=0)
+        gaps = {b: per_map[name].mean(axis=0) - per_map[b][0] for b in present
+                if name in per_map and b in per_map and per_map[name].shape[1:] == per_map[b].shape[1:]}
+        lines.append(f"| {name} | " + " | ".join(comparison(mean, curves[b][0], map_gaps=gaps.get(b))
+                                                 for b in present) + " |")
+    return ("Against the baselines, every step from 25 to 400 (s.e.: the standard error of the mean over maps of the"
+            " learner's seed-mean minus the baseline's litter found on each map):\n\n" + "\n".join(lines) + "\n\n")

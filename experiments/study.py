@@ -42,7 +42,9 @@ the last one's finalists after their run directories are gone.
 `--planners METRICS ...` adds the agents of `experiments.evaluate` records
 (`metrics.json`, the README protocol) as further baselines, named by their
 `--set` overrides, e.g. the planners given the learner's litter-only reward:
-"planner:4 (entropy_divisor=inf)".
+"planner:4 (entropy_divisor=inf)". A record without overrides replaces the
+baselines of the same names (`baselines.json` keeps means only; e.g.
+`results/planner_default/metrics.json` has their per-map curves too).
 """
 
 from __future__ import annotations
@@ -313,34 +315,6 @@ def baseline_curves(out: Path, run: Path) -> dict[str, dict]:
     return {name: records[name] for name in BASELINES}
 
 
-def _spans(steps: np.ndarray) -> str:
-    """'25–48, 52–142' for the sorted steps [25, 26, ..., 48, 52, ...]."""
-    breaks = np.flatnonzero(np.diff(steps) > 1)
-    starts, ends = steps[np.r_[0, breaks + 1]], steps[np.r_[breaks, len(steps) - 1]]
-    return ", ".join(f"{a}" if a == b else f"{a}–{b}" for a, b in zip(starts, ends))
-
-
-def comparison(curve, baseline, first: int = 25, map_gaps=None) -> str:
-    """Where the mean curve `curve` (T + 1,) is behind `baseline` (T + 1,) at the steps first..T.
-
-    'ahead at every step 25–400 (by ≥ 1.2)' or 'behind at 25–48, 52–142 (by ≤ 1.4, at step 34)'; a tie counts
-    as behind. With `map_gaps` (maps, T + 1), the learner's minus the baseline's litter on each map (the same
-    maps, litter and noise), the steps where the mean gap is more than two standard errors of it below zero
-    follow: '...; over 2 s.e. at 30–33' or '...; over 2 s.e. nowhere'."""
-    steps = np.arange(first, len(curve))
-    gap = np.asarray(curve, np.float64)[first:] - np.asarray(baseline, np.float64)[first:]
-    if np.all(gap > 0):
-        return f"ahead at every step {first}–{steps[-1]} (by ≥ {gap.min():.1f})"
-    worst = int(np.argmin(gap))
-    text = f"behind at {_spans(steps[gap <= 0])} (by ≤ {abs(gap[worst]):.1f}, at step {steps[worst]}"
-    if map_gaps is None:
-        return text + ")"
-    map_gaps = np.asarray(map_gaps, np.float64)[:, first:]
-    se = map_gaps.std(axis=0, ddof=1) / np.sqrt(len(map_gaps))
-    clear = steps[map_gaps.mean(axis=0) + 2 * se < 0]
-    return text + f"; over 2 s.e. {'at ' + _spans(clear) if len(clear) else 'nowhere'})"
-
-
 def ppo_runs(paths: list[Path]) -> dict[str, dict]:
     """{"PPO <network>, <policy>": {curves (runs, T + 1), env_steps, minutes}} of `experiments.train_ppo` runs."""
     groups: dict[str, dict] = {}
@@ -387,7 +361,10 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
            earlier: dict[str, np.ndarray] | None = None, planners: list[Path] = ()) -> str:
     """Markdown table, one row per variant, PPO group and earlier learner curve (`earlier_curves`, whose runs
     need not be here): mean +- std over its finished seeds / runs; then the baselines (BASELINES and the
-    agents of the `planners` records, `evaluated_agents`)."""
+    agents of the `planners` records, `evaluated_agents`), and each learner against each baseline
+    (`agents.reports.baseline_table`)."""
+    from agents.reports import baseline_table
+
     header = ("| variant | overrides | seeds | " + " | ".join(f"@{t}" for t in STEPS)
               + " | env steps | updates | train min |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
@@ -432,25 +409,6 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
             + validation_table(out, variants, seeds))
     (out / "study.md").write_text(text)
     return text
-
-
-def baseline_table(curves: dict[str, np.ndarray], baselines: list[str], per_map: dict | None = None) -> str:
-    """Each learner's mean curve against each baseline's (`baselines`, names in `curves`) at every step from 25
-    (`comparison`); where both have `per_map` curves (runs, maps, T + 1), with the steps where the learner's
-    seed-mean is behind by more than two standard errors of the per-map gap."""
-    learners = [name for name in curves if name not in baselines]
-    present, per_map = [name for name in baselines if name in curves], per_map or {}
-    if not learners or not present:
-        return ""
-    lines = ["| mean curve | " + " | ".join(present) + " |", "|" + "---|" * (len(present) + 1)]
-    for name in learners:
-        mean = curves[name].mean(axis=0)
-        gaps = {b: per_map[name].mean(axis=0) - per_map[b][0] for b in present
-                if name in per_map and b in per_map and per_map[name].shape[1:] == per_map[b].shape[1:]}
-        lines.append(f"| {name} | " + " | ".join(comparison(mean, curves[b][0], map_gaps=gaps.get(b))
-                                                 for b in present) + " |")
-    return ("Against the baselines, every step from 25 to 400 (s.e.: the standard error of the mean over maps of the"
-            " learner's seed-mean minus the baseline's litter found on each map):\n\n" + "\n".join(lines) + "\n\n")
 
 
 def validation_table(out: Path, variants: list[str], seeds: list[int]) -> str:

@@ -12,6 +12,7 @@ from typing import NamedTuple
 import numpy as np
 import pytest
 
+from agents import reports
 from agents.checkpoint import save_checkpoint
 from agents.overrides import apply_overrides
 from agents.presets import get_config
@@ -191,10 +192,10 @@ def test_comparison_names_the_steps_behind_and_the_largest_gap():
     learner[30:41] = baseline[30:41] - 2.0  # behind at 30..40
     learner[40] = baseline[40] - 3.5  # the worst, at 40
     learner[100] = baseline[100]  # a tie
-    assert study.comparison(learner, baseline) == "behind at 30–40, 100 (by ≤ 3.5, at step 40)"
-    assert study.comparison(baseline + 0.25, baseline) == "ahead at every step 25–400 (by ≥ 0.2)"
+    assert reports.comparison(learner, baseline) == "behind at 30–40, 100 (by ≤ 3.5, at step 40)"
+    assert reports.comparison(baseline + 0.25, baseline) == "ahead at every step 25–400 (by ≥ 0.2)"
     learner[:25] = -10.0  # before the first step counted: ignored
-    assert study.comparison(learner, baseline, first=41) == "behind at 100 (by ≤ 0.0, at step 100)"
+    assert reports.comparison(learner, baseline, first=41) == "behind at 100 (by ≤ 0.0, at step 100)"
 
 
 def test_comparison_says_where_the_gap_is_over_two_standard_errors_of_the_per_map_gap():
@@ -205,9 +206,9 @@ def test_comparison_says_where_the_gap_is_over_two_standard_errors_of_the_per_ma
     gaps[:, 30:41] = -1.0
     gaps[:, 100] = [-3.0, 2.0, -3.0, 2.0]
     learner = baseline + gaps.mean(axis=0)
-    assert (study.comparison(learner, baseline, map_gaps=gaps)
+    assert (reports.comparison(learner, baseline, map_gaps=gaps)
             == "behind at 30–40, 100 (by ≤ 1.0, at step 30; over 2 s.e. at 30–40)")
-    assert (study.comparison(learner, baseline, first=41, map_gaps=gaps)
+    assert (reports.comparison(learner, baseline, first=41, map_gaps=gaps)
             == "behind at 100 (by ≤ 0.5, at step 100; over 2 s.e. nowhere)")
 
 

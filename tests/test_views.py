@@ -265,12 +265,17 @@ def test_move_pose_windows_are_the_pose_values_around_each_moves_target():
     bank = random_bank(params, n=3)
     obs, _ = jax.jit(jax.vmap(lambda k: reset(k, params, bank)))(jax.random.split(jax.random.PRNGKey(5), 3))
     moves = planar_moves(params)
-    value = value_channel(obs, params)
-    got = move_pose_windows(pose_values(obs, value, params, square_offsets(2)), moves)
+
+    @jax.jit
+    def windows_and_direct(obs):  # jitted: run eagerly, the 9 ray casts compile op by op
+        value = value_channel(obs, params)
+        got = move_pose_windows(pose_values(obs, value, params, square_offsets(2)), moves)
+        direct = [pose_values(obs, value, params, jnp.asarray(move) + square_offsets(1)) for move in moves]
+        return got, jnp.stack(direct, axis=1)
+
+    got, direct = windows_and_direct(obs)
     assert got.shape == (3, 8, 9)
-    for a, move in enumerate(moves):
-        direct = pose_values(obs, value, params, jnp.asarray(move) + square_offsets(1))
-        np.testing.assert_allclose(got[:, a], direct, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(got, direct, rtol=1e-6, atol=1e-7)
     assert np.ptp(np.asarray(got)) > 0  # the poses differ: the test compares something
 
 
