@@ -133,20 +133,25 @@ def comparison(curve, baseline, first: int = 25, map_gaps=None) -> str:
     return text + f"; over 2 s.e. {'at ' + _spans(clear) if len(clear) else 'nowhere'})"
 
 
-def baseline_table(curves: dict[str, np.ndarray], baselines: list[str], per_map: dict | None = None) -> str:
-    """Each learner's mean curve against each baseline's (`baselines`, names in `curves`) at every step from 25
-    (`comparison`); where both have `per_map` curves (runs, maps, T + 1), with the steps where the learner's
-    seed-mean is behind by more than two standard errors of the per-map gap."""
+def baseline_table(curves: dict[str, np.ndarray], baselines: list[str], per_map: dict | None = None,
+                   first: int = 25) -> str:
+    """Each learner's mean curve against each baseline's (`baselines`, names in `curves`) at every step from
+    `first` (`comparison`); where both have `per_map` curves (runs, maps, T + 1), with the steps where the
+    learner's seed-mean is behind by more than two standard errors of the per-map gap. The last column counts
+    the steps where the learner is behind (or level with) at least one of the baselines."""
     learners = [name for name in curves if name not in baselines]
     present, per_map = [name for name in baselines if name in curves], per_map or {}
     if not learners or not present:
         return ""
-    lines = ["| mean curve | " + " | ".join(present) + " |", "|" + "---|" * (len(present) + 1)]
+    best = np.max([curves[b][0] for b in present], axis=0)[first:]
+    lines = ["| mean curve | " + " | ".join(present) + " | steps behind any |", "|" + "---|" * (len(present) + 2)]
     for name in learners:
         mean = curves[name].mean(axis=0)
         gaps = {b: per_map[name].mean(axis=0) - per_map[b][0] for b in present
                 if name in per_map and b in per_map and per_map[name].shape[1:] == per_map[b].shape[1:]}
-        lines.append(f"| {name} | " + " | ".join(comparison(mean, curves[b][0], map_gaps=gaps.get(b))
-                                                 for b in present) + " |")
-    return ("Against the baselines, every step from 25 to 400 (s.e.: the standard error of the mean over maps of the"
-            " learner's seed-mean minus the baseline's litter found on each map):\n\n" + "\n".join(lines) + "\n\n")
+        behind = int(np.sum(mean[first:] <= best))
+        lines.append(f"| {name} | " + " | ".join(comparison(mean, curves[b][0], first, gaps.get(b)) for b in present)
+                     + f" | {behind} of {len(best)} |")
+    return (f"Against the baselines, every step from {first} to {len(best) + first - 1} (s.e.: the standard error of"
+            " the mean over maps of the learner's seed-mean minus the baseline's litter found on each map):\n\n"
+            + "\n".join(lines) + "\n\n")

@@ -172,7 +172,7 @@ def test_report_adds_the_agents_of_evaluate_records_as_baselines(tmp_path):
     assert "planner:4 (entropy_divisor=inf) |" in table.splitlines()[2]  # a column of its own
     # the same gap on both maps: no spread, so over 2 s.e. wherever behind
     assert ("behind at 25–400 (by ≤ 40.0, at step 400; over 2 s.e. at 25–400) | ahead at every step 25–400 (by ≥ 1.2) |"
-            in table)
+            " 376 of 376 |" in table)  # behind some baseline (planner:4) at every step from 25 to 400
     assert set(study.earlier_curves(tmp_path / "study_curves.json")) == {"cpu_value (1 seeds)"}
     with pytest.raises(SystemExit):
         study.main(["--out", str(tmp_path), "--variants", "cpu_value", "--report", "--planners", "nope.json"])
@@ -194,6 +194,10 @@ def test_comparison_names_the_steps_behind_and_the_largest_gap():
     learner[100] = baseline[100]  # a tie
     assert reports.comparison(learner, baseline) == "behind at 30–40, 100 (by ≤ 3.5, at step 40)"
     assert reports.comparison(baseline + 0.25, baseline) == "ahead at every step 25–400 (by ≥ 0.2)"
+    table = reports.baseline_table({"learner": learner[None], "b": baseline[None], "c": baseline[None] - 5.0},
+                                   ["b", "c"])
+    assert "| learner | behind at 30–40, 100 (by ≤ 3.5, at step 40) | ahead at every step" in table
+    assert table.rstrip().splitlines()[-1].endswith("| 12 of 376 |")  # 30..40 and the tie at 100 (c is never ahead)
     learner[:25] = -10.0  # before the first step counted: ignored
     assert reports.comparison(learner, baseline, first=41) == "behind at 100 (by ≤ 0.0, at step 100)"
 
