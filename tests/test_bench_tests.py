@@ -12,9 +12,8 @@ def test_compile_flags_keep_a_flag_already_set_and_leave_out_what_xla_rejects(mo
     monkeypatch.setenv("XLA_FLAGS", "--xla_backend_optimization_level=3")
     fast_compile_flags(("--xla_backend_optimization_level=1",))  # already chosen: kept, nothing tried
     assert os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=3"
-    fast_compile_flags(("--xla_no_such_flag_in_xla=1",))  # XLA would abort on it: the probe fails, left out
-    assert os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=3"
-    fast_compile_flags(("--xla_dump_hlo_as_text=false", "--xla_no_such_flag_in_xla=1"))  # the known one is added
+    # XLA would abort on the unknown flag: the probe of both fails, each alone is tried, only the known one added
+    fast_compile_flags(("--xla_dump_hlo_as_text=false", "--xla_no_such_flag_in_xla=1"))
     assert os.environ["XLA_FLAGS"] == "--xla_backend_optimization_level=3 --xla_dump_hlo_as_text=false"
 
 
