@@ -270,14 +270,13 @@ def test_move_head_shares_its_weights_across_moves():
     features = jax.random.normal(jax.random.PRNGKey(2), (3, 512))
     moves = planar_moves(params)
     head = MoveHead(outputs=11)
-    variables = jax.jit(lambda k: head.init(k, features, view, poses, moves))(jax.random.PRNGKey(1))
+    variables = head.init(jax.random.PRNGKey(1), features, view, poses, moves)
     four = jax.eval_shape(lambda k: head.init(k, features, view, poses, moves[:4]), jax.random.PRNGKey(1))
     assert jax.tree.map(jnp.shape, variables) == jax.tree.map(jnp.shape, four)
     perm = np.array([3, 0, 7, 5, 1, 6, 2, 4])
     for key in (None, jax.random.PRNGKey(9)):
-        both = jax.jit(lambda v, k: (head.apply(v, features, view, poses, moves, k),
-                                     head.apply(v, features, view, poses, moves[perm], k)))
-        out, permuted = both(variables, key)
+        out = head.apply(variables, features, view, poses, moves, key)
+        permuted = head.apply(variables, features, view, poses, moves[perm], key)
         assert out.shape == (3, 8, 11) and np.ptp(np.asarray(out)) > 0
         np.testing.assert_allclose(permuted, out[:, perm], rtol=1e-5, atol=1e-6)
 
