@@ -220,7 +220,8 @@ def test_cpu_move_presets_are_cpu_value_with_move_values():
 @pytest.mark.parametrize("name, variant", [("cpu_pose", "move_pose2"), ("cpu_stack", "pose_stack"),
                                            ("cpu_gamma90", "stack_gamma90"), ("cpu_no_entropy", "g90_no_entropy"),
                                            ("cpu_move_head", "ne_move_head_ema"),
-                                           ("cpu_short_episodes", "mh_ep200"), ("cpu_deep", "mh_deep")])
+                                           ("cpu_short_episodes", "mh_ep200"), ("cpu_deep", "mh_deep"),
+                                           ("cpu_deep_short", "mh_deep_ep200")])
 def test_study_finalist_presets_are_their_study_variants(name, variant):
     """`experiments.train --config NAME` trains the study's VARIANT runs: the same config but for its name."""
     from experiments.study import VARIANTS
