@@ -42,9 +42,10 @@ the last one's finalists after their run directories are gone.
 `--planners METRICS ...` adds the agents of `experiments.evaluate` records
 (`metrics.json`, the README protocol) as further baselines, named by their
 `--set` overrides, e.g. the planners given the learner's litter-only reward:
-"planner:4 (entropy_divisor=inf)". A record without overrides replaces the
-baselines of the same names (`baselines.json` keeps means only; e.g.
-`results/planner_default/metrics.json` has their per-map curves too).
+"planner:4 (entropy_divisor=inf)". A record without overrides stands in for
+the built-in baselines of the same names, which are then neither evaluated
+nor read from `baselines.json` (e.g. `results/planner_default/metrics.json`,
+all five with their per-map curves).
 """
 
 from __future__ import annotations
@@ -301,18 +302,18 @@ def baselines(config, names=BASELINES) -> dict:
     return {name: evaluate(builtin_policy(name, params), params, validation, episodes=40, seed=0) for name in names}
 
 
-def baseline_curves(out: Path, run: Path) -> dict[str, dict]:
-    """`baselines` on the same maps, litter and noise as `run`'s evaluation, cached in OUT/baselines.json
+def baseline_curves(out: Path, run: Path, names=BASELINES) -> dict[str, dict]:
+    """`baselines` `names` on the same maps, litter and noise as `run`'s evaluation, cached in OUT/baselines.json
     (a baseline the cache lacks is evaluated and added)."""
     cache = out / "baselines.json"
     records = json.loads(cache.read_text()) if cache.exists() else {}
-    missing = [name for name in BASELINES if name not in records]
+    missing = [name for name in names if name not in records]
     if missing:
         from agents.runs import load_config
 
         records |= {name: _litter(results) for name, results in baselines(load_config(run), missing).items()}
         cache.write_text(json.dumps(records))
-    return {name: records[name] for name in BASELINES}
+    return {name: records[name] for name in names}
 
 
 def ppo_runs(paths: list[Path]) -> dict[str, dict]:
@@ -392,7 +393,9 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
             curves[name] = values
             lines.append(f"| {name} | (earlier report) | {len(values)} | "
                          + " | ".join(_mean_std(values[:, t]) for t in STEPS) + " | – | – | – |")
-    references = (baseline_curves(out, first_run) if first_run is not None else {}) | evaluated_agents(list(planners))
+    evaluated = evaluated_agents(list(planners))  # a record without overrides stands in for BASELINES' names
+    builtin = [name for name in BASELINES if name not in evaluated]
+    references = (baseline_curves(out, first_run, builtin) if first_run is not None else {}) | evaluated
     for name, record in references.items():
         cells = " | ".join(f"{record['litter'][str(t)]:.1f}" for t in STEPS)
         lines.append(f"| (baseline) {name} | – | – | {cells} | – | – | – |")

@@ -245,6 +245,24 @@ def test_baseline_cache_is_topped_up_with_the_baselines_it_lacks(tmp_path, monke
     assert study.baseline_curves(tmp_path, tmp_path / "run") == records and len(asked) == 3  # now from the cache
 
 
+def test_a_planners_record_without_overrides_stands_in_for_the_builtin_baselines(tmp_path, monkeypatch):
+    """With an experiments.evaluate record of all five baselines (default rewards), the report neither evaluates
+    them nor needs OUT/baselines.json, and the record's curves are the ones compared."""
+    curve = [t / 10 for t in range(401)]
+    path = tmp_path / "cpu_value_s0"
+    path.mkdir()
+    (path / "final_eval.json").write_text("{}")
+    (path / "study_eval.json").write_text(json.dumps(dict(env_steps=1, updates=1, minutes=1.0, curve=curve,
+                                                          litter={str(t): curve[t] for t in study.STEPS})))
+    metrics = tmp_path / "metrics.json"
+    metrics.write_text(json.dumps(dict(config=dict(overrides={}), agents={
+        name: dict(curve_mean=[2 * c for c in curve]) for name in study.BASELINES})))
+    monkeypatch.setattr(study, "baselines", lambda config, names: pytest.fail(f"evaluated {names}"))
+    text = study.report(tmp_path, ["cpu_value"], [0], planners=[metrics])
+    assert not (tmp_path / "baselines.json").exists()
+    assert "| (baseline) planner:4 | – | – | 5.0 | 10.0 |" in text and text.count("(baseline)") == 5
+
+
 def test_an_earlier_reports_learners_join_the_table_without_their_runs(tmp_path, capsys):
     """--earlier: the learner curves of an old study_curves.json become rows and plot lines; its baselines do not."""
     old = tmp_path / "old_curves.json"
