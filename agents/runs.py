@@ -5,6 +5,9 @@
 
 A run directory holds:
   config.json            the resolved TrainConfig (the run's identity; resuming reads it)
+  environment.jsonl      one line per start and resume: the env step it began at, the time, and the code,
+                         packages, CPU and XLA devices it ran on (`agents.provenance`; the same seed gives
+                         the same run only on the same of these)
   metrics.jsonl          one line per chunk: env_steps, updates, steps/s, training-episode stats
   eval.jsonl             one line per validation: Table-1 rows after 50 steps, at step 350 and at the end
   training_curve.png     training-episode metric, loss; validation litter vs env steps and training minutes
@@ -41,12 +44,14 @@ from agents.envs import make_env
 from agents.devices import replicated_value
 from agents.learner import make_train, policy_variables, summarize_chunk
 from agents.networks import QNetwork, make_network
+from agents.provenance import differences, environment
 
 CONFIG_FILE = "config.json"
 POLICY_DIR = "policy"  # the policy's variables of the latest checkpoint (`learner.policy_variables`; small)
 CHECKPOINT_DIR = "checkpoints"
 METRICS_FILE = "metrics.jsonl"
 EVAL_FILE = "eval.jsonl"
+ENVIRONMENT_FILE = "environment.jsonl"
 PLOT_FILE = "training_curve.png"
 
 Variables = dict[str, Any]
@@ -207,10 +212,18 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
         state = fns.init(key)
         if writer:
             out.mkdir(parents=True, exist_ok=True)
-            for name in (METRICS_FILE, EVAL_FILE):
+            for name in (METRICS_FILE, EVAL_FILE, ENVIRONMENT_FILE):
                 (out / name).unlink(missing_ok=True)
     if writer:  # only now: a failed resume leaves every file as it was
         (out / CONFIG_FILE).write_text(config.to_json())
+        here = environment()
+        earlier = _read_jsonl(out / ENVIRONMENT_FILE)
+        changed = differences(earlier[0], here) if earlier else []
+        if changed:
+            print(f"warning: resumed on other software or hardware than the run started on ({'; '.join(changed)}): "
+                  "it may not continue exactly as a straight run would", flush=True)
+        _append_json(out / ENVIRONMENT_FILE, dict(env_steps=int(replicated_value(state.env_steps)),
+                                                  started=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **here))
 
     def checkpoint(state) -> None:
         host = fns.get(state)  # every process takes part in gathering the state

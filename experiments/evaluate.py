@@ -23,6 +23,7 @@ from typing import Any, Sequence
 from agents.overrides import parse_fields, split_assignment
 from agents.evaluation import evaluate, record_episode
 from agents.policies import BUILTIN, Policy, builtin_policy, with_breaker
+from agents.provenance import environment
 from agents.reports import table, write_report
 from mapping_jax.cli import exit_with_error
 from mapping_jax.maps import MapBank, default_bank, load_bank, shipped_split
@@ -166,6 +167,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "episodes": args.episodes, "steps": steps, "seed": args.seed, "breaker": args.breaker,
         "collision_mode": "forbid", "litter_per_map": params.litter_count,
         "belief_threshold": params.belief_threshold,
+        "environment": environment(),  # what the numbers were computed with (agents.provenance)
     }
     metrics = write_report(results, args.out, config, episode=args.episode_view, gif=gifs)
     print(f"{args.preset} preset, {args.episodes} episodes on {maps.heights.shape[0]} maps ({args.maps}), "

@@ -53,14 +53,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import subprocess
-import sys
-import time
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 
+from agents.runner import exit_if_failed, finished, run_command, run_dir, train_all
 from mapping_jax.cli import exit_with_error
 
 STEPS = (25, 50, 100, 200, 350, 400)
@@ -153,6 +151,9 @@ VARIANTS: dict[str, Variant] = {
     # The deep torso (mh_deep: behind the best planner at the fewest steps, ahead of it over 143-349) on mh_ep200's
     # 200-step episodes (ahead early).
     "mh_deep_ep200": Variant("cpu_move_head", ("torso=deep", "max_steps=200")),
+    # The other way to spend the deep torso's compute: mh_ep200's shallow torso with twice the updates per env step
+    # (replay ratio 1/8 instead of 1/16), at about mh_deep_ep200's wall-clock (experiments.bench_train).
+    "mh_ep200_rr2": Variant("cpu_move_head", ("max_steps=200", "env_steps_per_update=8")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
@@ -170,79 +171,10 @@ def overrides(variant: str) -> str:
     return " ".join([f"{preset} preset", *(["study schedule"] if len(extra) < len(sets) else []), *extra])
 
 
-def run_dir(out: Path, variant: str, seed: int) -> Path:
-    return out / f"{variant}_s{seed}"
-
-
-def run_command(path: Path, preset: str, sets) -> list[str]:
-    """The `experiments.train` command of the run in `path`: resumed if it has a checkpoint, else new from
-    `preset` with the overrides `sets` (shared by every runner in experiments/).
-
-    A run that stopped before its first checkpoint (no checkpoint, no saved
-    policy) has nothing to resume: its folder is moved aside
-    (`<run>.no_checkpoint`, then `.no_checkpoint-2`, ...) and the run starts
-    over. Finished records without checkpoints (copied from results/) stay.
-    """
-    from agents.checkpoint import checkpoints_newest_first
-    from agents.runs import CHECKPOINT_DIR, CONFIG_FILE, POLICY_DIR
-
-    command = [sys.executable, "-m", "experiments.train", "--out", str(path), "--no-progress"]
-    if (path / CONFIG_FILE).exists():
-        if checkpoints_newest_first(path / CHECKPOINT_DIR) or (path / POLICY_DIR).exists():
-            return command + ["--resume"]
-        aside, n = path.with_name(f"{path.name}.no_checkpoint"), 1
-        while aside.exists():
-            n += 1
-            aside = path.with_name(f"{path.name}.no_checkpoint-{n}")
-        path.rename(aside)
-    return command + ["--config", preset] + [arg for s in sets for arg in ("--set", s)]
-
-
 def train_command(out: Path, variant: str, seed: int) -> list[str]:
     """The `experiments.train` command of one run (new or resumed)."""
     preset, sets = VARIANTS[variant]
     return run_command(run_dir(out, variant, seed), preset, [f"seed={seed}", *sets])
-
-
-def finished(path: Path) -> bool:
-    return (path / "final_eval.json").exists()
-
-
-def train_all(commands: dict[Path, list[str]], jobs: int, is_finished=finished, poll_seconds: float = 5.0) -> list[Path]:
-    """Run every unfinished run's command ({run directory: command}), `jobs` at a time; logs in `<run>.log`.
-
-    is_finished(run directory) -> bool: by default the run has its final
-    evaluation. A run whose command fails is reported on stderr when it ends
-    (with its log's last line) and the others go on; returns the failed runs.
-    """
-    pending = [(path, command) for path, command in commands.items() if not is_finished(path)]
-    running: list[tuple[Path, subprocess.Popen]] = []
-    failed: list[Path] = []
-    while pending or running:
-        ended = [(path, p) for path, p in running if p.poll() is not None]  # one poll: none ends unseen
-        running = [item for item in running if item not in ended]
-        for path, process in ended:
-            if process.returncode:
-                lines = path.with_suffix(".log").read_text().splitlines() or [""]
-                print(f"error: {path}: training exited with status {process.returncode}: {lines[-1]}",
-                      file=sys.stderr, flush=True)
-                failed.append(path)
-        while pending and len(running) < jobs:
-            path, command = pending.pop(0)
-            print(" ".join(command[1:]), flush=True)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            with open(path.with_suffix(".log"), "a") as log:  # the child keeps its copy
-                running.append((path, subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT)))
-        if pending or running:
-            time.sleep(poll_seconds)
-    return failed
-
-
-def exit_if_failed(failed: list[Path]) -> None:
-    """After the report: exit with an error naming the runs `train_all` saw fail, if any."""
-    if failed:
-        exit_with_error(f"{len(failed)} run(s) failed, see their logs: " + ", ".join(str(p.with_suffix(".log"))
-                                                                                   for p in failed))
 
 
 BASELINES = ("lawnmower", "greedy", "planner", "planner:3", "planner:4")  # the planner at horizons 2, 3, 4
@@ -305,14 +237,23 @@ def baselines(config, names=BASELINES) -> dict:
 def baseline_curves(out: Path, run: Path, names=BASELINES) -> dict[str, dict]:
     """`baselines` `names` on the same maps, litter and noise as `run`'s evaluation, cached in OUT/baselines.json
     (a baseline the cache lacks is evaluated and added)."""
+    from agents.provenance import differences, environment
+
     cache = out / "baselines.json"
     records = json.loads(cache.read_text()) if cache.exists() else {}
+    made_with, here = records.pop("environment", None), environment()
+    changed = (["it records nothing of what made it"] if records and made_with is None
+               else differences(made_with or here, here))
+    if changed and any(name in records for name in names):
+        print(f"warning: {cache} may not be what this code on this machine gives ({'; '.join(changed)}): a "
+              "planner's near-tied argmax can go the other way; delete it to evaluate them again", flush=True)
     missing = [name for name in names if name not in records]
     if missing:
         from agents.runs import load_config
 
+        stamp = made_with if records else here  # an old cache without a record keeps having none
         records |= {name: _litter(results) for name, results in baselines(load_config(run), missing).items()}
-        cache.write_text(json.dumps(records))
+        cache.write_text(json.dumps(records | ({"environment": stamp} if stamp else {})))
     return {name: records[name] for name in names}
 
 

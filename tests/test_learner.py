@@ -7,6 +7,7 @@ the Figure-9 storage and the compact-state round trip there.
 
 from __future__ import annotations
 
+import json
 import math
 
 import jax
@@ -257,6 +258,27 @@ def test_policy_ema_is_a_moving_average_that_training_does_not_read(trained, tmp
         np.testing.assert_array_equal(np.asarray(a), b)
         np.testing.assert_array_equal(v, b)
     assert not np.array_equal(jax.tree.leaves(policy)[0], jax.tree.leaves(saved.variables)[0])
+
+
+def test_a_run_records_what_it_ran_on_and_warns_when_resumed_elsewhere(tmp_path, monkeypatch, capsys):
+    """environment.jsonl gains a line at each start and resume (`agents.provenance`); resuming on other software
+    or hardware says what changed. A time budget that is up at once: each start saves its state untrained."""
+    import agents.runs
+    from agents.runs import ENVIRONMENT_FILE, train
+
+    config, run = small_config(), tmp_path / "run"
+    lines = lambda: [json.loads(line) for line in (run / ENVIRONMENT_FILE).read_text().splitlines()]
+    train(config, run, resuming=False, progress=False, minutes=1e-9)
+    (first,) = lines()
+    assert first["env_steps"] == 0 and first["packages"]["jax"] == jax.__version__
+    assert first["device_count"] == jax.device_count() and "warning" not in capsys.readouterr().out
+    elsewhere = {k: v for k, v in first.items() if k not in ("env_steps", "started")} | {"cpu": "another CPU"}
+    monkeypatch.setattr(agents.runs, "environment", lambda: elsewhere)
+    train(config, run, resuming=True, progress=False, minutes=1e-9)
+    assert [line["env_steps"] for line in lines()] == [0, 0]
+    assert lines()[1]["cpu"] == "another CPU"
+    out = capsys.readouterr().out
+    assert f"resumed on other software or hardware than the run started on (cpu {first['cpu']!r} -> 'another CPU')" in out
 
 
 def test_staggered_starts_truncate_the_first_episodes_at_different_times(trained):

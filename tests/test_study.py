@@ -16,6 +16,7 @@ from agents import reports
 from agents.checkpoint import save_checkpoint
 from agents.overrides import apply_overrides
 from agents.presets import get_config
+from agents.provenance import environment
 from experiments import study
 
 
@@ -243,6 +244,24 @@ def test_baseline_cache_is_topped_up_with_the_baselines_it_lacks(tmp_path, monke
     assert records["lawnmower"]["litter"]["50"] == 1.0 and records["planner:4"]["curve"][400] == 5.0
     assert json.loads((tmp_path / "baselines.json").read_text()) == records
     assert study.baseline_curves(tmp_path, tmp_path / "run") == records and len(asked) == 3  # now from the cache
+
+
+def test_a_new_baseline_cache_records_what_made_it_and_warns_when_that_changed(tmp_path, monkeypatch, capsys):
+    class Results(NamedTuple):
+        litter_found: np.ndarray
+
+        def row(self, t):
+            return dict(mean=float(self.litter_found[:, t].mean()))
+
+    monkeypatch.setattr(study, "baselines", lambda config, names: {n: Results(np.ones((2, 401))) for n in names})
+    monkeypatch.setattr("agents.runs.load_config", lambda run: None)
+    first = study.baseline_curves(tmp_path, tmp_path / "run", ["greedy"])
+    assert json.loads((tmp_path / "baselines.json").read_text())["environment"] == environment()
+    assert study.baseline_curves(tmp_path, tmp_path / "run", ["greedy"]) == first
+    assert "warning" not in capsys.readouterr().out  # same code, same machine
+    monkeypatch.setattr("agents.provenance.environment", lambda: dict(environment(), cpu="another CPU"))
+    assert study.baseline_curves(tmp_path, tmp_path / "run", ["greedy"]) == first
+    assert "may not be what this code on this machine gives (cpu " in capsys.readouterr().out
 
 
 def test_a_planners_record_without_overrides_stands_in_for_the_builtin_baselines(tmp_path, monkeypatch):

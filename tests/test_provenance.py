@@ -1,0 +1,25 @@
+"""agents.provenance: what a result was computed with, and what changed since."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import jax
+
+from agents.provenance import PACKAGES, differences, environment
+
+
+def test_environment_names_the_code_packages_and_devices_as_json():
+    record = json.loads(json.dumps(environment()))
+    assert set(record["packages"]) == set(PACKAGES) and record["packages"]["jax"] == jax.__version__
+    assert record["backend"] == jax.default_backend() and record["device_count"] == jax.device_count()
+    assert record["code"] is None or re.fullmatch(r"[0-9a-f]{4,40}(\+changes)?", record["code"]), record["code"]
+    assert isinstance(record["cpu"], str) and record["cpu"]
+
+
+def test_differences_list_each_changed_field_and_nothing_else():
+    before = dict(code="abc1234", packages=dict(jax="0.1", numpy="2.0"), cpu="A", xla_flags="", device_count=1)
+    assert differences(before, before) == []
+    after = dict(before, packages=dict(jax="0.2", numpy="2.0", flax="0.9"), cpu="B")
+    assert differences(before, after) == ["flax None -> 0.9", "jax 0.1 -> 0.2", "cpu 'A' -> 'B'"]
