@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.study import exit_if_failed, run_command, run_dir, train_all
+from agents.runner import exit_if_failed, run_command, run_dir, train_all
 from mapping_jax.cli import exit_with_error
 
 VARIANTS: dict[str, tuple[str, ...]] = {"collision_free": ("collision_free=true",),

@@ -33,7 +33,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from experiments.study import baselines, exit_if_failed, finished, run_command, run_curve, train_all
+from agents.runner import exit_if_failed, finished, run_command, train_all
+from experiments.study import baselines, run_curve
 from mapping_jax.cli import exit_with_error
 
 
@@ -54,7 +55,7 @@ ROWS = (
     Row("large", "Deep Rainbow l=1 h=100", "rainbow_large_h100"),
     Row("large", "Shallow Rainbow l=1 h=100", "rainbow_large_shallow"),
     Row("large", "Deep Rainbow l=1 h=25 collision-free", "rainbow_large_collision_free"),
-    Row("large", "ours: cpu_move_head", "cpu_move_head"),  # not in PAPER: trained on its own schedule
+    Row("large", "ours: cpu_deep_short", "cpu_deep_short"),  # not in PAPER: trained on its own schedule
 )
 
 # The paper's Table 1: litter after 50 steps and at the end of the episode (of 63).

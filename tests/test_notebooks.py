@@ -42,7 +42,7 @@ def tiny_runs(root: Path) -> Path:
     bench_speed.write_tables([row], {"batch": 4}, root / "speed")
     for variant in coverage.VARIANTS:
         coverage_run(coverage.run_dir(root / "coverage", variant, 0), variant, 0)
-    run = root / "final" / "cpu_move_head_s0"  # the notebook's folder name; the tiny preset's network inside
+    run = root / "final" / "cpu_deep_short_s0"  # the notebook's folder name; the tiny preset's network inside
     run.mkdir(parents=True)
     config = get_config("tiny")
     (run / "config.json").write_text(config.to_json())
@@ -78,6 +78,6 @@ def test_notebook_executes(path, monkeypatch, tmp_path):
     if path.name == "paper_figures.ipynb":
         text = "".join(output.get("text", "") for cell in notebook.cells for output in cell.get("outputs", []))
         assert "is not there yet" not in text, text  # every section found its runs
-        for name in ("figure5.png", "litter_curves.png", "training_cpu_move_head_s0.png", "figure20.png", "figure1.png"):
+        for name in ("figure5.png", "litter_curves.png", "training_cpu_deep_short_s0.png", "figure20.png", "figure1.png"):
             assert (runs / "figures" / name).stat().st_size > 5000, name
         assert (runs / "coverage" / "coverage.png").exists()

@@ -19,7 +19,7 @@ def sets_of(command: list[str]) -> list[str]:
 
 def test_every_paper_row_has_the_papers_numbers_and_a_valid_command_on_the_budget(tmp_path):
     learned = [row for row in table1.ROWS if row.preset is not None]
-    assert {(r.map, r.name) for r in table1.ROWS} == set(table1.PAPER) | {("large", "ours: cpu_move_head")}
+    assert {(r.map, r.name) for r in table1.ROWS} == set(table1.PAPER) | {("large", "ours: cpu_deep_short")}
     for row in learned:
         command = table1.train_command(tmp_path, row, 1, env_steps=400_000)
         config = apply_overrides(get_config(command[command.index("--config") + 1]), sets_of(command))
@@ -60,7 +60,7 @@ def test_report_puts_ours_beside_the_paper(tmp_path):
     text = table1.report(tmp_path, [lm, row, table1.ROWS[-1]], [0, 1])
     assert "| large | LM | – | – | 3.2 | 52.5 | 4.5 | 52.7 |" in text
     assert "| large | Deep Rainbow l=1 h=100 | 2 | 1000 | 5.6 ± 0.6 | 45.0 ± 5.0 | 19.3 | 46.3 |" in text
-    assert "cpu_move_head" not in text  # no finished run: no row
+    assert "cpu_deep_short" not in text  # no finished run: no row
     assert (tmp_path / "table1.md").read_text() == text
 
 
