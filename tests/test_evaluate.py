@@ -146,6 +146,7 @@ def test_cli_writes_metrics_csv_and_plots(tmp_path):
     stored = json.loads((out / "metrics.json").read_text())
     assert stored["config"]["n_maps"] == 2 and stored["config"]["steps"] == 6
     assert stored["config"]["overrides"] == {"grid_shape": [10, 10, 24], "n_beams": 5}
+    assert stored["config"]["environment"]["packages"]["jax"] == jax.__version__  # what computed them
     assert set(stored["agents"]) == {"lawnmower", "random"} == set(metrics["agents"])
     assert len(stored["agents"]["random"]["litter_found_end"]) == 2
     csv = (out / "curves_lawnmower.csv").read_text().splitlines()
