@@ -130,8 +130,8 @@ PRESETS: dict[str, TrainConfig] = {
     # cpu_move_head with the deep residual torso of Figure 18 on the same 720k env steps (1.7x the compute per env
     # step): the study's mh_deep (rounds 17-18), behind or level with some planner at the fewest of the steps 25-400.
     "cpu_deep": _with(_CPU_MOVE_HEAD, network=dict(torso="deep")),
-    # cpu_deep trained on 200-step episodes (as cpu_short_episodes): the study's mh_deep_ep200 (rounds 17-19), the
-    # best 3-seed mean at every reported step and behind some planner at the fewest steps 25-400 (146 of 376).
+    # cpu_deep trained on 200-step episodes (as cpu_short_episodes): the study's mh_deep_ep200 (rounds 17-20), the
+    # best 3-seed mean at every reported step and behind some planner at the fewest steps 25-400 (135 of 376).
     "cpu_deep_short": _with(_CPU_MOVE_HEAD, network=dict(torso="deep"), env=dict(max_steps=200)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(

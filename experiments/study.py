@@ -241,19 +241,18 @@ def baseline_curves(out: Path, run: Path, names=BASELINES) -> dict[str, dict]:
 
     cache = out / "baselines.json"
     records = json.loads(cache.read_text()) if cache.exists() else {}
-    made_with, here = records.pop("environment", None), environment()
-    changed = (["it records nothing of what made it"] if records and made_with is None
-               else differences(made_with or here, here))
-    if changed and any(name in records for name in names):
-        print(f"warning: {cache} may not be what this code on this machine gives ({'; '.join(changed)}): a "
-              "planner's near-tied argmax can go the other way; delete it to evaluate them again", flush=True)
+    made_with = records.pop("environment", None) if records else environment()  # a new cache: what makes it now
+    if any(name in records for name in names):
+        changed = differences(made_with, environment()) if made_with else ["it records nothing of what made it"]
+        if changed:
+            print(f"warning: {cache} may not be what this code on this machine gives ({'; '.join(changed)}): a "
+                  "planner's near-tied argmax can go the other way; delete it to evaluate them again", flush=True)
     missing = [name for name in names if name not in records]
     if missing:
         from agents.runs import load_config
 
-        stamp = made_with if records else here  # an old cache without a record keeps having none
         records |= {name: _litter(results) for name, results in baselines(load_config(run), missing).items()}
-        cache.write_text(json.dumps(records | ({"environment": stamp} if stamp else {})))
+        cache.write_text(json.dumps(records | ({"environment": made_with} if made_with else {})))
     return {name: records[name] for name in names}
 
 

@@ -217,25 +217,24 @@ def test_comparison_says_where_the_gap_is_over_two_standard_errors_of_the_per_ma
             == "behind at 100 (by ≤ 0.5, at step 100; over 2 s.e. nowhere)")
 
 
+class FakeResults(NamedTuple):
+    """What `study.baselines` returns per agent, as far as the cache reads it (agents.evaluation.Results)."""
+
+    litter_found: np.ndarray  # (episodes, T + 1)
+
+    def row(self, t):
+        return dict(mean=float(self.litter_found[:, t].mean()))
+
+
 def test_baseline_cache_is_topped_up_with_the_baselines_it_lacks(tmp_path, monkeypatch):
     """An OUT/baselines.json from before planner:3 and planner:4 keeps its rows; only the missing ones are evaluated."""
     record = lambda value: dict(litter={str(t): value for t in study.STEPS}, curve=[value] * 401)
     (tmp_path / "baselines.json").write_text(json.dumps({"lawnmower": record(1.0), "greedy": record(2.0)}))
     asked = []
 
-    class Results(NamedTuple):
-        value: float
-
-        def row(self, t):
-            return dict(mean=self.value)
-
-        @property
-        def litter_found(self):
-            return np.full((3, 401), self.value)
-
     def fake(config, names):
         asked.extend(names)
-        return {name: Results(float(i + 3)) for i, name in enumerate(names)}
+        return {name: FakeResults(np.full((3, 401), float(i + 3))) for i, name in enumerate(names)}
 
     monkeypatch.setattr(study, "baselines", fake)
     monkeypatch.setattr("agents.runs.load_config", lambda run: None)
@@ -247,13 +246,7 @@ def test_baseline_cache_is_topped_up_with_the_baselines_it_lacks(tmp_path, monke
 
 
 def test_a_new_baseline_cache_records_what_made_it_and_warns_when_that_changed(tmp_path, monkeypatch, capsys):
-    class Results(NamedTuple):
-        litter_found: np.ndarray
-
-        def row(self, t):
-            return dict(mean=float(self.litter_found[:, t].mean()))
-
-    monkeypatch.setattr(study, "baselines", lambda config, names: {n: Results(np.ones((2, 401))) for n in names})
+    monkeypatch.setattr(study, "baselines", lambda config, names: {n: FakeResults(np.ones((2, 401))) for n in names})
     monkeypatch.setattr("agents.runs.load_config", lambda run: None)
     first = study.baseline_curves(tmp_path, tmp_path / "run", ["greedy"])
     assert json.loads((tmp_path / "baselines.json").read_text())["environment"] == environment()
