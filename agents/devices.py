@@ -38,10 +38,12 @@ SPLIT, WHOLE = PartitionSpec(ENV_AXIS), PartitionSpec()
 
 
 class DataParallel:
-    """jit + shard_map of the learner's functions over `mesh`; `state_type` is the TrainState class."""
+    """jit + shard_map of the learner's functions over `mesh`; `state_type` is the TrainState class;
+    `compiler_options` (jax.jit's) for init and the state functions."""
 
-    def __init__(self, mesh: jax.sharding.Mesh, state_type: type, init: Callable) -> None:
-        self.mesh = mesh
+    def __init__(self, mesh: jax.sharding.Mesh, state_type: type, init: Callable,
+                 compiler_options: dict[str, Any] | None = None) -> None:
+        self.mesh, self.compiler_options = mesh, compiler_options
         self.wait = mesh.devices.flat[0].platform == "cpu"  # see the module docstring
         self.specs = state_type(variables=WHOLE, target_variables=WHOLE, opt_state=WHOLE, env_state=SPLIT,
                                 replay=SPLIT, key=WHOLE, env_steps=WHOLE, updates=WHOLE, iteration=WHOLE,
@@ -54,7 +56,7 @@ class DataParallel:
         shape = jax.eval_shape(init_stacked, jax.random.PRNGKey(0))
         self.shardings = jax.tree.map(lambda spec, part: jax.tree.map(lambda _: NamedSharding(mesh, spec), part),
                                       self.specs, shape, is_leaf=lambda x: isinstance(x, PartitionSpec))
-        self.init = jax.jit(init_stacked, out_shardings=self.shardings)
+        self.init = jax.jit(init_stacked, out_shardings=self.shardings, compiler_options=compiler_options)
 
     def put(self, host_state) -> Any:
         """A host copy of a TrainState (a checkpoint) onto the mesh, split and replicated as the learner has it."""
@@ -87,7 +89,8 @@ class DataParallel:
         # scheme's empty rank signal) replicated, and the next call would compile the function again.
         whole = NamedSharding(self.mesh, WHOLE)
         out_shardings = (self.shardings, whole) if metrics else self.shardings
-        return self._jit(run, (self.specs,), out_specs, donate_argnums=0, out_shardings=out_shardings)
+        return self._jit(run, (self.specs,), out_specs, donate_argnums=0, out_shardings=out_shardings,
+                         compiler_options=self.compiler_options)
 
     def sample(self, sample: Callable) -> Callable:
         """(key, stacked replay, beta) -> each device's batch_size / D items, one device's after another

@@ -114,11 +114,16 @@ def make_optimizer(config: OptimiserConfig, total_updates: int) -> optax.Gradien
     return adam
 
 
-def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None) -> TrainFns:
+def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None,
+               compiler_options: dict[str, Any] | None = None) -> TrainFns:
     """Build the jitted init / block / chunk functions of `config` on `env`.
 
     `scan`: run a chunk's learning blocks as one lax.scan instead of a host
     loop; default: on accelerators, not on the CPU (module docstring).
+    `compiler_options`: XLA options (`jax.jit`'s) for the programs a run
+    repeats: init, the blocks, the chunk's scan and the re-rank, e.g.
+    {"xla_backend_optimization_level": 1} where XLA_FLAGS asks for less
+    optimisation elsewhere (the test suite, tests/conftest.py).
     """
     schedule, optimiser, net_config = config.schedule, config.optimiser, config.network
     num_envs, devices = schedule.num_envs, schedule.devices
@@ -296,20 +301,21 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None) -
 
     if scan is None:
         scan = jax.default_backend() != "cpu"
+    jit = functools.partial(jax.jit, compiler_options=compiler_options)
     state_fns = dict(act=functools.partial(block, learning=False), train=functools.partial(block, learning=True),
                      scan=scan_chunk)
     if sharded:
-        dp = DataParallel(env_mesh(devices), TrainState, init)
+        dp = DataParallel(env_mesh(devices), TrainState, init, compiler_options)
         jitted = {name: dp.state_fn(fn) for name, fn in state_fns.items()} | {"rerank": dp.state_fn(rerank, False)}
         init_fn, put, sample, step = dp.init, dp.put, dp.sample(replay_fns.sample), dp.gradient_step(gradient_step)
         no_seeds = lambda *_: _raise(ValueError("vmapped seeds need schedule.devices=1"))
         vmapped = dict(act=no_seeds, train=no_seeds, rerank=no_seeds, init=no_seeds)
     else:
-        jitted = {name: jax.jit(fn, donate_argnums=0) for name, fn in (state_fns | {"rerank": rerank}).items()}
-        init_fn, put, sample, step = jax.jit(init), jax.device_put, jax.jit(replay_fns.sample), jax.jit(gradient_step)
-        vmapped = {name: jax.jit(jax.vmap(fn), donate_argnums=0) for name, fn in
+        jitted = {name: jit(fn, donate_argnums=0) for name, fn in (state_fns | {"rerank": rerank}).items()}
+        init_fn, put, sample, step = jit(init), jax.device_put, jax.jit(replay_fns.sample), jax.jit(gradient_step)
+        vmapped = {name: jit(jax.vmap(fn), donate_argnums=0) for name, fn in
                    dict(act=state_fns["act"], train=state_fns["train"], rerank=rerank).items()}
-        vmapped["init"] = jax.jit(jax.vmap(init))
+        vmapped["init"] = jit(jax.vmap(init))
 
     def run_chunk(ts: TrainState, seeds: bool) -> tuple[TrainState, dict[str, Array]]:
         """`iterations_per_chunk` iterations: a host loop over jitted blocks (the state stays on device),

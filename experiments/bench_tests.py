@@ -5,8 +5,9 @@
 
 Runs pytest in a subprocess with this module as a plugin (`-p
 experiments.bench_tests`): it turns on `jax_log_compiles` and writes one
-tab-separated line per finished XLA compilation (test, function, seconds)
-and per test call (test, TEST, seconds) to a file per process in a fresh
+tab-separated line per finished XLA compilation (test, function, seconds),
+per tracing or lowering to MLIR (test, TRACE, seconds) and per test call
+(test, TEST, seconds) to a file per process in a fresh
 folder, so that xdist workers do not interleave. The compile cache is a
 fresh folder too (`-o cache_dir`), so every program is compiled as on a
 clean clone. Then it prints the totals, a table per file and the slowest
@@ -30,6 +31,7 @@ import time
 from pathlib import Path
 
 LOG_DIR = "MAPPING_JAX_BENCH_TESTS_DIR"  # set for the pytest subprocess: where its processes write
+TRACE = "TRACE"  # the function column of a tracing or lowering line
 
 # ---- the plugin (active only inside that subprocess) ---------------------------------------------------
 _current = ["(collection)"]  # the test running now
@@ -41,10 +43,16 @@ def _write(name: str, what: str, seconds: str | float) -> None:
 
 
 class _Compiles(logging.Handler):
+    """Each finished XLA compilation (its function) and each tracing or lowering to MLIR (TRACE)."""
+
     def emit(self, record):
-        found = re.match(r"Finished XLA compilation of (.*) in ([0-9.]+) sec", record.getMessage())
+        message = record.getMessage()
+        found = re.match(r"Finished XLA compilation of (.*) in ([0-9.]+) sec", message)
         if found:
             _write(_current[0], found.group(1), found.group(2))
+        found = re.match(r"Finished (?:tracing|jaxpr to MLIR module conversion) .* in ([0-9.]+) sec", message)
+        if found:
+            _write(_current[0], TRACE, found.group(1))
 
 
 def pytest_configure(config):
@@ -67,26 +75,30 @@ def pytest_runtest_logreport(report):  # under xdist the controller logs each te
 
 # ---- the report ----------------------------------------------------------------------------------------
 def summarize(lines: list[str], top: int = 20) -> str:
-    """The tables for the logged `lines` ("test<TAB>function or TEST<TAB>seconds")."""
-    test, compiled = {}, collections.defaultdict(float)
+    """The tables for the logged `lines` ("test<TAB>function, TEST or TRACE<TAB>seconds")."""
+    test, compiled, traced = {}, collections.defaultdict(float), collections.defaultdict(float)
     functions = collections.defaultdict(lambda: [0, 0.0])  # function -> [compiles, seconds], over all tests
     for line in lines:
         name, what, seconds = line.rstrip("\n").split("\t")
         if what == "TEST":
             test[name] = float(seconds)
+        elif what == TRACE:
+            traced[name] += float(seconds)
         else:
             compiled[name] += float(seconds)
             functions[what][0] += 1
             functions[what][1] += float(seconds)
-    per_file = collections.defaultdict(lambda: [0, 0.0, 0.0])
+    per_file = collections.defaultdict(lambda: [0, 0.0, 0.0, 0.0])
     for name, seconds in test.items():
         row = per_file[name.split("::")[0]]
-        row[0], row[1], row[2] = row[0] + 1, row[1] + seconds, row[2] + compiled.get(name, 0.0)
-    out = [f"{len(test)} tests: {sum(test.values()):.0f} s summed, of it compiling {sum(compiled.values()):.0f} s",
-           "", "| file | tests | s | compiling s |", "|---|---|---|---|"]
-    out += [f"| {f} | {n} | {t:.1f} | {c:.1f} |" for f, (n, t, c) in sorted(per_file.items(), key=lambda x: -x[1][1])]
-    out += ["", "| test | s | compiling s |", "|---|---|---|"]
-    out += [f"| {name} | {t:.1f} | {compiled.get(name, 0.0):.1f} |"
+        row[:] = row[0] + 1, row[1] + seconds, row[2] + compiled.get(name, 0.0), row[3] + traced.get(name, 0.0)
+    out = [f"{len(test)} tests: {sum(test.values()):.0f} s summed, of it compiling {sum(compiled.values()):.0f} s, "
+           f"tracing and lowering {sum(traced.values()):.0f} s",
+           "", "| file | tests | s | compiling s | tracing + lowering s |", "|---|---|---|---|---|"]
+    out += [f"| {f} | {n} | {t:.1f} | {c:.1f} | {r:.1f} |"
+            for f, (n, t, c, r) in sorted(per_file.items(), key=lambda x: -x[1][1])]
+    out += ["", "| test | s | compiling s | tracing + lowering s |", "|---|---|---|---|"]
+    out += [f"| {name} | {t:.1f} | {compiled.get(name, 0.0):.1f} | {traced.get(name, 0.0):.1f} |"
             for name, t in sorted(test.items(), key=lambda x: -x[1])[:top]]
     out += ["", "| compiled function | compiles | s |", "|---|---|---|"]
     out += [f"| {name} | {n} | {t:.1f} |" for name, (n, t) in sorted(functions.items(), key=lambda x: -x[1][1])[:top]]

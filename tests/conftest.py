@@ -8,24 +8,28 @@ import subprocess
 import sys
 
 
-def fast_compile_flags(flags: tuple[str, ...] = ("--xla_backend_optimization_level=1",
+def fast_compile_flags(flags: tuple[str, ...] = ("--xla_backend_optimization_level=0",
                                                  "--xla_cpu_use_fusion_emitters=false",
                                                  "--xla_llvm_disable_expensive_passes=true")) -> None:
     """Add XLA CPU options that compile faster to XLA_FLAGS, before JAX starts.
 
     The suite's time is mostly XLA compiling small programs that then run
-    briefly (74% of it, measured). LLVM optimisation level 1 instead of 2 and
-    fusions emitted the older way cut its compile time by more than half
-    (summed over tests, `python -m experiments.bench_tests`, one run each
-    beside a training: 1133 s at XLA's defaults, 751 s at level 1, 497 s
-    with both), at about the same time to run. Skipping LLVM's expensive
-    passes saves another 5-8% of the compiling (test_env, test_views and a
-    learner test, twice each beside two trainings: 92 and 90 s against 97
-    and 98 s); level 0 would save 40% but ran the gridworld learning test
-    about 6x slower. Subprocesses (CLI tests, xdist workers, notebook
-    kernels) inherit them. A flag already in XLA_FLAGS wins; XLA aborts on
-    flags it does not know, so a JAX started in a subprocess tries them
-    first; if it fails, each alone, and only those it accepts are kept.
+    briefly. LLVM optimisation level 1 instead of 2 and fusions emitted the
+    older way cut its compile time by more than half (summed over tests,
+    `python -m experiments.bench_tests`, one run each beside a training:
+    1133 s at XLA's defaults, 751 s at level 1, 497 s with both), at about
+    the same time to run; skipping LLVM's expensive passes saved another
+    5-8%. Level 0 halves the compiling once more (756 s against 324 s summed,
+    both beside a training), but ran the learner's blocks 8x slower (the
+    gridworld learning test: 239 s against 29 s); the learner tests compile
+    the programs they run hundreds of times at level 1 (`make_train`'s
+    `compiler_options`, tests/test_learner.OPTIMISED). Programs compiled
+    apart may differ in the last bit more often at level 0; tests that
+    compare two programs' floats say how closely they agree. Subprocesses
+    (CLI tests, xdist workers, notebook kernels) inherit the flags. A flag
+    already in XLA_FLAGS wins; XLA aborts on flags it does not know, so a
+    JAX started in a subprocess tries them first; if it fails, each alone,
+    and only those it accepts are kept.
     """
     current = os.environ.get("XLA_FLAGS", "")
     wanted = [flag for flag in flags if flag.split("=")[0] not in current]

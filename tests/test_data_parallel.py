@@ -17,7 +17,7 @@ from agents.checkpoint import load_checkpoint, save_checkpoint
 from agents.envs import coverage_env
 from agents.learner import make_train
 from agents.replay import sum_tree_build
-from tests.test_learner import SMALL, small_config
+from tests.test_learner import OPTIMISED, SMALL, assert_trees_equal, small_config
 
 pytestmark = pytest.mark.skipif(jax.device_count() < 2, reason="needs 2 XLA devices (conftest asks for them)")
 
@@ -27,18 +27,14 @@ def one_and_two():
     """(config, one-device fns, two-device fns) of the small gridworld learner."""
     config = small_config()
     two = small_config("schedule.devices=2")
-    return config, make_train(config, coverage_env(config.env, SMALL)), make_train(two, coverage_env(two.env, SMALL))
+    build = lambda config: make_train(config, coverage_env(config.env, SMALL), compiler_options=OPTIMISED)
+    return config, build(config), build(two)
 
 
 def columns(replay_leaf):
     """A two-device replay leaf (2, R, B/2, ...) as the one-device layout (R, B, ...)."""
     x = np.asarray(replay_leaf)
     return np.concatenate([x[0], x[1]], axis=1)
-
-
-def assert_trees_equal(a, b):
-    for x, y in zip(jax.tree.leaves(jax.device_get(a)), jax.tree.leaves(jax.device_get(b)), strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_two_devices_act_and_store_like_one(one_and_two):

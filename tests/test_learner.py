@@ -32,16 +32,31 @@ SMALL = gw.parse_layout(SMALL_LAYOUT.replace("/", "\n"))[None]  # (1, 5, 5)
 
 
 def small_config(*sets: str):
-    """The coverage preset shrunk to seconds: the 5 x 5 layout, 4 envs, 20-iteration chunks, 30-step episodes."""
+    """The coverage preset shrunk to seconds: the 5 x 5 layout, 4 envs, 20-iteration chunks, 30-step episodes,
+    and the policy kept as a moving average of the parameters (as the mapping presets do; training never reads it,
+    so the tests share one program with it rather than compile a second one)."""
     base = [f"layout={SMALL_LAYOUT}", "num_envs=4", "env_steps_per_update=4", "iterations_per_chunk=20",
             "learning_starts=32", "buffer_size=800", "batch_size=16", "max_steps=30", "target_update_period=20",
-            "decay_steps=400", "off_step=600", "total_env_steps=800", "lr=1e-3"]
+            "decay_steps=400", "off_step=600", "total_env_steps=800", "lr=1e-3", "policy_ema=0.9"]
     return apply_overrides(get_config("coverage"), base + list(sets))
+
+
+# XLA's optimisation level for the programs these tests run hundreds of times: the suite compiles at level 0
+# (conftest), which compiles in half the time but ran the learner's blocks 8x slower.
+OPTIMISED = {"xla_backend_optimization_level": 1}
 
 
 def small_fns(*sets: str):
     config = small_config(*sets)
-    return config, make_train(config, coverage_env(config.env, SMALL))
+    return config, make_train(config, coverage_env(config.env, SMALL), compiler_options=OPTIMISED)
+
+
+def assert_trees_equal(a, b):
+    flat_a, tree_a = jax.tree_util.tree_flatten(jax.device_get(a))
+    flat_b, tree_b = jax.tree_util.tree_flatten(jax.device_get(b))
+    assert tree_a == tree_b
+    for x, y in zip(flat_a, flat_b):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 @pytest.fixture(scope="module")
@@ -134,11 +149,8 @@ def test_resume_is_bitwise_exact(trained, tmp_path):
     resumed = jax.device_put(restored)
     for _ in range(2):
         resumed, _ = fns.chunk(resumed)
-    flat_a, tree_a = jax.tree_util.tree_flatten(straight)
-    flat_b, tree_b = jax.tree_util.tree_flatten(jax.device_get(resumed))
-    assert tree_a == tree_b
-    for a, b in zip(flat_a, flat_b):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert straight.average_params is not None  # the moving average resumes too
+    assert_trees_equal(straight, resumed)
 
 
 def test_two_seeds_under_vmap_equal_each_seed_alone(trained):
@@ -197,7 +209,7 @@ def test_dddqn_with_terminal_collisions_and_rank_priorities(dddqn):
 def test_a_chunk_as_one_lax_scan_equals_the_host_loop(dddqn):
     """The accelerator form of a chunk (`make_train(scan=True)`), re-ranks included, run on the CPU."""
     config, loop = dddqn
-    scanned = make_train(config, coverage_env(config.env, SMALL), scan=True)
+    scanned = make_train(config, coverage_env(config.env, SMALL), scan=True, compiler_options=OPTIMISED)
     ts, _ = loop.chunk(loop.init(jax.random.PRNGKey(0)))  # the first chunk starts before learning: host loop
     copy = lambda tree: jax.tree.map(jnp.copy, tree)
     a, metrics_a = loop.chunk(copy(ts))
@@ -212,30 +224,30 @@ def test_a_chunk_as_one_lax_scan_equals_the_host_loop(dddqn):
 
 def test_policy_ema_is_a_moving_average_that_training_does_not_read(trained, tmp_path, monkeypatch):
     """optimiser.policy_ema = 0.9: after each learning block the average moves towards the online parameters by
-    1 - 0.9^updates_per_iteration, the online parameters train exactly as without it, and a run directory's
-    saved policy and its validation use the average (`learner.policy_variables`). The gridworld has no
-    validation maps, so the run is handed a stand-in and `validate` records what it is given."""
+    1 - 0.9^updates_per_iteration; a block given another average trains exactly as before (nothing but the average
+    reads it); a run directory's saved policy and its validation use the average (`learner.policy_variables`).
+    The gridworld has no validation maps, so the run is handed a stand-in and `validate` records what it is given."""
     import agents.runs
     from agents.checkpoint import load_latest
     from agents.runs import load_run, train
 
-    _, plain = trained
-    config, fns = small_fns("policy_ema=0.9")
+    config, fns = trained
     keep = 0.9 ** config.schedule.updates_per_iteration
     host = lambda tree: jax.tree.map(np.asarray, jax.device_get(tree))
+    copy = lambda tree: jax.tree.map(jnp.copy, tree)  # the blocks donate their input
     ts, _ = fns.chunk(fns.init(jax.random.PRNGKey(0)))  # learning starts inside the first chunk
-    reference, _ = plain.chunk(plain.init(jax.random.PRNGKey(0)))
-    assert plain.init(jax.random.PRNGKey(0)).average_params is None
     for _ in range(3):
         before = host(ts.average_params)
-        ts, _ = fns.train_block(ts)
-        reference, _ = plain.train_block(reference)
+        other = copy(ts).replace(average_params=jax.tree.map(lambda a: a + 1.0, ts.average_params))
+        ts, metrics = fns.train_block(ts)
+        other, other_metrics = fns.train_block(other)
         after, online = host(ts.average_params), host(ts.variables["params"])
         for a, b, p in zip(jax.tree.leaves(after), jax.tree.leaves(before), jax.tree.leaves(online), strict=True):
             np.testing.assert_allclose(a, keep * b + (1 - keep) * p, rtol=1e-5, atol=1e-7)
-    for a, b in zip(jax.tree.leaves(ts.variables), jax.tree.leaves(reference.variables), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    assert policy_variables(ts)["params"] is ts.average_params and policy_variables(reference) is reference.variables
+        assert_trees_equal(ts.replace(average_params=None), other.replace(average_params=None))
+        assert_trees_equal(metrics, other_metrics)
+    assert policy_variables(ts)["params"] is ts.average_params
+    assert policy_variables(ts.replace(average_params=None)) is ts.variables  # policy_ema=None: the online ones
 
     validated = []
 
@@ -248,7 +260,7 @@ def test_policy_ema_is_a_moving_average_that_training_does_not_read(trained, tmp
     monkeypatch.setattr(agents.runs, "training_maps", lambda config: (training_maps(config)[0], "validation maps"))
     monkeypatch.setattr("agents.evaluation.validate", record_validation)
     run = tmp_path / "run"
-    train(config, run, resuming=False, progress=False)  # its env and programs are `fns`': nothing new to compile
+    train(small_config("total_env_steps=160"), run, resuming=False, progress=False)  # two chunks
     state_shape = jax.eval_shape(fns.init, jax.random.PRNGKey(0))
     saved, _, _ = load_latest(run / "checkpoints", state_shape)
     _, _, policy = load_run(run)
@@ -299,10 +311,11 @@ def test_staggered_starts_truncate_the_first_episodes_at_different_times(trained
 
 def test_gridworld_coverage_is_learned_within_seconds(trained):
     """Greedy Q (legal actions only) after 50 chunks of the base config (4k env steps, 993 updates, the
-    `trained` programs: nothing new to compile) covers the small layout better than random moves: 13.9
+    `trained` programs: nothing new to compile) covers the small layout better than random moves: 12.9
     entropy units against 7.8 in 20 steps (64 episodes; the untrained network's greedy policy: 3.0). After
     40 chunks the seeds were still apart (seeds 0, 1, 2: 2.8, 5.3 and 4.7 above random on one machine,
-    5.7, 5.4 and 5.5 on another), so the test trains a little longer than that."""
+    5.7, 5.4 and 5.5 on another), so the test trains a little longer than that. Fragile: the same seed with
+    initial weights a rounding error apart (init compiled at level 0) ended below random (6.7 against 7.8)."""
     _, fns = trained
     ts = fns.init(jax.random.PRNGKey(0))
     for _ in range(50):

@@ -265,18 +265,22 @@ def test_move_head_shares_its_weights_across_moves():
 
     params = EnvParams.large(entropy_divisor=float("inf"))
     obs = _obs(jax.random.PRNGKey(0), 3).at[..., 3].set(-1.0).at[:, 5, 7, 3].set(0.2)
-    value = value_channel(obs, params)
-    view, poses = egocentric_view(obs, value), pose_values(obs, value, params, square_offsets(2))
+    # jitted: run op by op, the views and the head compile each of their hundreds of small ops on their own
+    def views(obs):
+        value = value_channel(obs, params)
+        return egocentric_view(obs, value), pose_values(obs, value, params, square_offsets(2))
+
+    view, poses = jax.jit(views)(obs)
     features = jax.random.normal(jax.random.PRNGKey(2), (3, 512))
     moves = planar_moves(params)
     head = MoveHead(outputs=11)
-    variables = head.init(jax.random.PRNGKey(1), features, view, poses, moves)
+    variables = jax.jit(lambda k: head.init(k, features, view, poses, moves))(jax.random.PRNGKey(1))
     four = jax.eval_shape(lambda k: head.init(k, features, view, poses, moves[:4]), jax.random.PRNGKey(1))
     assert jax.tree.map(jnp.shape, variables) == jax.tree.map(jnp.shape, four)
     perm = np.array([3, 0, 7, 5, 1, 6, 2, 4])
     for key in (None, jax.random.PRNGKey(9)):
-        out = head.apply(variables, features, view, poses, moves, key)
-        permuted = head.apply(variables, features, view, poses, moves[perm], key)
+        apply = lambda moves: jax.jit(lambda v: head.apply(v, features, view, poses, moves, key))(variables)
+        out, permuted = apply(moves), apply(moves[perm])
         assert out.shape == (3, 8, 11) and np.ptp(np.asarray(out)) > 0
         np.testing.assert_allclose(permuted, out[:, perm], rtol=1e-5, atol=1e-6)
 

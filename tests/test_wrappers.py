@@ -71,6 +71,12 @@ def test_rollout_matches_functional_api(maps):
             np.testing.assert_array_equal(obs, np.asarray(ref_obs))
 
 
+def assert_same_obs(vector_obs, single_obs):
+    """The vector env and the single envs are separate XLA programs: their observations agree to rounding
+    (bit for bit at XLA's optimisation level 1, up to 6e-8 apart at the suite's level 0)."""
+    np.testing.assert_allclose(vector_obs, single_obs, rtol=0, atol=1e-6)
+
+
 def test_vector_env_equals_single_envs_with_same_step_autoreset(maps):
     num_envs, seed = 3, 5
     envs = gymnasium.make_vec(wrappers.ENV_ID, num_envs=num_envs, vectorization_mode="vector_entry_point",
@@ -80,7 +86,7 @@ def test_vector_env_equals_single_envs_with_same_step_autoreset(maps):
     singles = [wrappers.UnderwaterMappingEnv(maps=maps, **OPTIONS) for _ in range(num_envs)]
     obs, _ = envs.reset(seed=seed)
     single_obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]
-    np.testing.assert_array_equal(obs, np.stack(single_obs))
+    assert_same_obs(obs, np.stack(single_obs))
     rng = np.random.default_rng(1)
     resets = 0
     for _ in range(9):
@@ -93,9 +99,9 @@ def test_vector_env_equals_single_envs_with_same_step_autoreset(maps):
             if term or trunc:
                 resets += 1
                 assert info["_final_obs"][i]
-                np.testing.assert_array_equal(info["final_obs"][i], o)  # last obs of the finished episode
+                assert_same_obs(info["final_obs"][i], o)  # last obs of the finished episode
                 o, _ = env.reset()  # SAME_STEP: the vector env already returns the new episode's obs
-            np.testing.assert_array_equal(obs[i], o)
+            assert_same_obs(obs[i], o)
     assert resets == num_envs  # every env truncated once at step 6
     envs.close()
 
@@ -160,7 +166,7 @@ def test_vector_env_equals_single_envs_with_next_step_autoreset(maps):
     assert envs.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP  # the default
     singles = [wrappers.UnderwaterMappingEnv(maps=maps, **OPTIONS) for _ in range(num_envs)]
     obs, _ = envs.reset(seed=seed)
-    np.testing.assert_array_equal(obs, np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]))
+    assert_same_obs(obs, np.stack([env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]))
     rng = np.random.default_rng(2)
     done = np.zeros(num_envs, bool)
     resets = 0
@@ -176,7 +182,7 @@ def test_vector_env_equals_single_envs_with_next_step_autoreset(maps):
             else:
                 o, r, term, trunc, step_info = env.step(int(actions[i]))
                 assert info["_litter_found"][i] and info["litter_found"][i] == step_info["litter_found"]
-            np.testing.assert_array_equal(obs[i], o)
+            assert_same_obs(obs[i], o)
             assert rewards[i] == pytest.approx(r) and (terminated[i], truncated[i]) == (term, trunc)
         done = terminated | truncated
     assert resets == 2 * num_envs
