@@ -1,4 +1,4 @@
-"""Where the test suite's time goes: each test's time and the XLA compile time inside it, per file.
+"""Where the test suite's time goes: each test's time and the XLA compiling, tracing and lowering inside it, per file.
 
     python -m experiments.bench_tests                       # the default suite, a cold compile cache
     python -m experiments.bench_tests -- tests/test_env.py  # pytest arguments after --

@@ -154,8 +154,8 @@ VARIANTS: dict[str, Variant] = {
     # The other way to spend the deep torso's compute: mh_ep200's shallow torso with twice the updates per env step
     # (replay ratio 1/8 instead of 1/16), at about mh_deep_ep200's wall-clock (experiments.bench_train).
     "mh_ep200_rr2": Variant("cpu_move_head", ("max_steps=200", "env_steps_per_update=8")),
-    # mh_deep_ep200 (= cpu_deep_short) on 1.5x its env steps, exploration stretched with them: about 95 minutes
-    # alone, what is left of the two-hour budget (round 20: 63 minutes for 720k env steps).
+    # mh_deep_ep200 (= cpu_deep_short) on 1.5x its env steps, exploration stretched with them, to spend the rest
+    # of the two-hour budget (round 20: 63 minutes for 720k env steps; this: about 90 alone, round 21).
     "mh_deep_ep200_long": Variant("cpu_move_head", ("torso=deep", "max_steps=200", "total_env_steps=1080000",
                                                     "decay_steps=540000", "off_step=864000")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
