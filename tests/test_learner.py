@@ -315,7 +315,8 @@ def test_gridworld_coverage_is_learned_within_seconds(trained):
     entropy units against 7.8 in 20 steps (64 episodes; the untrained network's greedy policy: 3.0). After
     40 chunks the seeds were still apart (seeds 0, 1, 2: 2.8, 5.3 and 4.7 above random on one machine,
     5.7, 5.4 and 5.5 on another), so the test trains a little longer than that. Fragile: the same seed with
-    initial weights a rounding error apart (init compiled at level 0) ended below random (6.7 against 7.8)."""
+    initial weights a rounding error apart (init compiled at level 0) ended below random (6.7 against 7.8),
+    and after 50 chunks seeds 0-5 were 5.2, 5.0, 5.5, 0.2, 2.9 and 4.0 above random (one machine)."""
     _, fns = trained
     ts = fns.init(jax.random.PRNGKey(0))
     for _ in range(50):
