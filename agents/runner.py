@@ -47,7 +47,9 @@ def run_command(path: Path, preset: str, sets) -> list[str]:
 
 
 def finished(path: Path) -> bool:
-    return (path / "final_eval.json").exists()
+    from agents.runs import FINAL_EVAL_FILE
+
+    return (path / FINAL_EVAL_FILE).exists()
 
 
 def train_all(commands: dict[Path, list[str]], jobs: int, is_finished=finished, poll_seconds: float = 5.0) -> list[Path]:

@@ -51,6 +51,7 @@ POLICY_DIR = "policy"  # the policy's variables of the latest checkpoint (`learn
 CHECKPOINT_DIR = "checkpoints"
 METRICS_FILE = "metrics.jsonl"
 EVAL_FILE = "eval.jsonl"
+FINAL_EVAL_FILE = "final_eval.json"  # written when a run ends: it is finished (`agents.runner.finished`)
 ENVIRONMENT_FILE = "environment.jsonl"
 PLOT_FILE = "training_curve.png"
 
@@ -297,7 +298,7 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
         checkpoint(state)
     if writer and chunks_done >= schedule.num_chunks and evaluate:
         final = validation(env_steps)
-        (out / "final_eval.json").write_text(json.dumps(final, indent=1))
+        (out / FINAL_EVAL_FILE).write_text(json.dumps(final, indent=1))
         print(f"final validation: after 50 steps {final['after_50']['mean']:.1f}, "
               f"at end {final['end']['mean']:.1f} litter", flush=True)
     return record

@@ -134,6 +134,21 @@ def test_chunk_compiles_once_and_lowers_the_loss(trained):
     assert "spectral" not in ts.variables  # the shallow torso has no spectral norm state
 
 
+def test_compiler_options_reach_the_programs_a_run_repeats(trained):
+    """`make_train(compiler_options=...)` goes to init and the blocks (one device) and to init (two devices): an
+    option XLA does not know fails each of them, before anything is compiled."""
+    _, fns = trained
+    ts = fns.init(jax.random.PRNGKey(0))
+    bad = {"xla_not_an_option": True}
+    for devices in (1, 2):
+        config = small_config(f"schedule.devices={devices}")
+        built = make_train(config, coverage_env(config.env, SMALL), compiler_options=bad)
+        calls = [lambda: built.init(jax.random.PRNGKey(0))] + ([lambda: built.act_block(ts)] if devices == 1 else [])
+        for call in calls:
+            with pytest.raises(jax.errors.JaxRuntimeError, match="No such compile option: 'xla_not_an_option'"):
+                call()
+
+
 def test_resume_is_bitwise_exact(trained, tmp_path):
     _, fns = trained
     straight = fns.init(jax.random.PRNGKey(3))
