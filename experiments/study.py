@@ -158,6 +158,10 @@ VARIANTS: dict[str, Variant] = {
     # of the two-hour budget (round 20: 63 minutes for 720k env steps; this: about 90 alone, round 21).
     "mh_deep_ep200_long": Variant("cpu_move_head", ("torso=deep", "max_steps=200", "total_env_steps=1080000",
                                                     "decay_steps=540000", "off_step=864000")),
+    # mh_deep_ep200_long with the learning rate cosine-decayed to a tenth over its updates (value_lr_decay steadied
+    # the late validations): round 21's longer run gained early and lost late; this asks whether a settled end keeps both.
+    "mh_deep_long_decay": Variant("cpu_move_head", ("torso=deep", "max_steps=200", "total_env_steps=1080000",
+                                                    "decay_steps=540000", "off_step=864000", "lr_final=2.5e-5")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)

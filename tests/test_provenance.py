@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import jax
+import pytest
 
 from agents.provenance import PACKAGES, differences, environment
 
@@ -23,3 +25,17 @@ def test_differences_list_each_changed_field_and_nothing_else():
     assert differences(before, before) == []
     after = dict(before, packages=dict(jax="0.2", numpy="2.0", flax="0.9"), cpu="B")
     assert differences(before, after) == ["flax None -> 0.9", "jax 0.1 -> 0.2", "cpu 'A' -> 'B'"]
+
+
+def test_constraints_pin_every_declared_dependency_and_name_no_paths():
+    """constraints.txt (the README's exact re-run) pins each package pyproject.toml asks for, in every extra."""
+    tomllib = pytest.importorskip("tomllib")
+    root = Path(__file__).resolve().parents[1]
+    project = tomllib.loads((root / "pyproject.toml").read_text())["project"]
+    declared = project["dependencies"] + [d for extra in project["optional-dependencies"].values() for d in extra]
+    canonical = lambda name: re.sub(r"[-_.]+", "-", name).lower()
+    wanted = {canonical(re.match(r"[A-Za-z0-9_.-]+", d).group()) for d in declared} | set(PACKAGES)
+    lines = [line for line in (root / "constraints.txt").read_text().splitlines() if line and not line.startswith("#")]
+    pins = dict(line.split("==") for line in lines if re.fullmatch(r"[A-Za-z0-9_.-]+==[A-Za-z0-9_.+-]+", line))
+    assert len(pins) == len(lines), [line for line in lines if line.split("==")[0] not in pins]  # no URLs, no paths
+    assert wanted <= {canonical(name) for name in pins}, wanted - {canonical(name) for name in pins}
