@@ -160,6 +160,7 @@ VARIANTS: dict[str, Variant] = {
                                                     "decay_steps=540000", "off_step=864000")),
     # mh_deep_ep200_long with the learning rate cosine-decayed to a tenth over its updates (value_lr_decay steadied
     # the late validations): round 21's longer run gained early and lost late; this asks whether a settled end keeps both.
+    # Round 22 (one seed): it ends highest (62.7 at step 400) but finds 48.0 at step 100 (cpu_deep_short: 49.4).
     "mh_deep_long_decay": Variant("cpu_move_head", ("torso=deep", "max_steps=200", "total_env_steps=1080000",
                                                     "decay_steps=540000", "off_step=864000", "lr_final=2.5e-5")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
