@@ -36,6 +36,7 @@ def test_constraints_pin_every_declared_dependency_and_name_no_paths():
     canonical = lambda name: re.sub(r"[-_.]+", "-", name).lower()
     wanted = {canonical(re.match(r"[A-Za-z0-9_.-]+", d).group()) for d in declared} | set(PACKAGES)
     lines = [line for line in (root / "constraints.txt").read_text().splitlines() if line and not line.startswith("#")]
-    pins = dict(line.split("==") for line in lines if re.fullmatch(r"[A-Za-z0-9_.-]+==[A-Za-z0-9_.+-]+", line))
-    assert len(pins) == len(lines), [line for line in lines if line.split("==")[0] not in pins]  # no URLs, no paths
-    assert wanted <= {canonical(name) for name in pins}, wanted - {canonical(name) for name in pins}
+    unpinned = [line for line in lines if not re.fullmatch(r"[A-Za-z0-9_.-]+==[A-Za-z0-9_.+-]+", line)]
+    assert unpinned == []  # each line NAME==VERSION: no URLs, no paths
+    pinned = {canonical(line.split("==")[0]) for line in lines}
+    assert wanted - pinned == set()
