@@ -47,7 +47,7 @@ def run_command(path: Path, preset: str, sets) -> list[str]:
 
 
 def finished(path: Path) -> bool:
-    from agents.runs import FINAL_EVAL_FILE  # here: agents.runs brings JAX and the learner, the launcher needs neither
+    from agents.runs import FINAL_EVAL_FILE  # here: agents.runs brings JAX and the learner
 
     return (path / FINAL_EVAL_FILE).exists()
 
