@@ -198,6 +198,7 @@ class NetworkConfig(_Part):
     v_min: float = -10.0
     v_max: float = 60.0
     sigma0: float = 0.5  # noisy-layer initial sigma
+    mirror_acting: bool = False  # the greedy policy (validation, evaluation) averages Q over the env's mirrors
 
     @property
     def rainbow(self) -> bool:
@@ -266,6 +267,7 @@ class ReplayConfig(_Part):
     scheme: Literal["proportional", "rank"] = "proportional"  # P ~ (signal + eps)^alpha | rank^-alpha (eq. 21)
     rank_every: int = 1000  # rank scheme: gradient updates between re-rankings (a full sort)
     q_floor: float = 0.1  # |Q| floor in the eq. 31 denominator (reward units)
+    mirror: bool = False  # each sampled transition mirrored by a random symmetry of the env (agents.symmetry)
 
     def rules(self):
         return [
@@ -408,6 +410,8 @@ class TrainConfig:
              f"learning_starts={schedule.learning_starts} exceeds buffer_size={replay.buffer_size}"),
             (self.exploration.demo_envs < schedule.num_envs,
              f"demo_envs={self.exploration.demo_envs} must leave the network some of the num_envs={schedule.num_envs}"),
+            (env.kind == "mapping" or not (self.network.mirror_acting or replay.mirror),
+             f"network.mirror_acting and replay.mirror need the mapping env's mirrors, got kind={env.kind!r}"),
             (self.exploration.demo_envs == 0 or schedule.devices == 1,
              f"demo_envs needs devices=1, got devices={schedule.devices}"),
         ]

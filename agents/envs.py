@@ -45,6 +45,9 @@ class LearnerEnv(NamedTuple):
     compact: Callable[[Any], Any]  # state -> storable pytree (small dtypes)
     expand: Callable[[Any], Array]  # compact(state) -> obs, bitwise what `observe` would give up to storage rounding
     expert: Callable[[int], Any] | None = None  # horizon -> `agents.demos.Expert` (None: no expert, no demos)
+    # (key, obs (M, ...), action (M,), next_obs) -> the same, each transition mapped by a random symmetry of the env
+    # (None: none known); `agents.config.ReplayConfig.mirror` applies it to every sampled batch
+    mirror: Callable[[Array, Array, Array, Array], tuple[Array, Array, Array]] | None = None
 
 
 def make_env(config: EnvConfig, maps: Any = None) -> LearnerEnv:
@@ -121,6 +124,7 @@ def mapping_env(config: EnvConfig, maps: Any) -> LearnerEnv:
     """
     from agents.demos import Expert
     from agents.planner import planner_policy
+    from agents.symmetry import PLANAR, mirror_transitions
     from mapping_jax.env import legal_action_mask, reset, step_auto_reset
     from mapping_jax.maps.bank import validate_source
     from mapping_jax.observation import observe
@@ -166,6 +170,8 @@ def mapping_env(config: EnvConfig, maps: Any) -> LearnerEnv:
         compact=compact,
         expand=expand,
         expert=expert,
+        mirror=(lambda key, obs, action, next_obs: mirror_transitions(key, obs, action, next_obs, params.action_set))
+        if params.action_set in PLANAR else None,
     )
 
 

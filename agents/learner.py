@@ -201,6 +201,15 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None,
                         demo_carry=None if demos is None else demos.refresh(ts.demo_carry, next_env, done))
         return ts, metrics
 
+    # ---- one minibatch ------------------------------------------------------------------------
+    def sample_batch(key: Array, replay, beta: Array) -> Batch:
+        """A minibatch; with `replay.mirror` each transition mapped by a random symmetry of the env (its own key)."""
+        batch = replay_fns.sample(key, replay, beta)
+        if not config.replay.mirror:
+            return batch
+        obs, action, next_obs = env.mirror(jax.random.fold_in(key, 1), batch.obs, batch.action, batch.next_obs)
+        return batch._replace(obs=obs, action=action, next_obs=next_obs)
+
     # ---- one gradient update ------------------------------------------------------------------
     has_spectral = "spectral" in jax.eval_shape(init, jax.random.PRNGKey(0)).variables
 
@@ -244,7 +253,7 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None,
             key_sample = jax.random.fold_in(key_sample, jax.lax.axis_index(ENV_AXIS))
         frac = jnp.minimum(env_steps.astype(jnp.float32) / schedule.total_env_steps, 1.0)  # beta annealing
         beta = config.replay.beta0 + (1.0 - config.replay.beta0) * frac
-        batch = replay_fns.sample(key_sample, replay, beta)
+        batch = sample_batch(key_sample, replay, beta)
         learner, (signal, stats) = gradient_step(*learner, batch, key_noise)
         return (*learner, replay_fns.update(replay, batch, signal)), stats
 
@@ -307,12 +316,12 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None,
     if sharded:
         dp = DataParallel(env_mesh(devices), TrainState, init, compiler_options)
         jitted = {name: dp.state_fn(fn) for name, fn in state_fns.items()} | {"rerank": dp.state_fn(rerank, False)}
-        init_fn, put, sample, step = dp.init, dp.put, dp.sample(replay_fns.sample), dp.gradient_step(gradient_step)
+        init_fn, put, sample, step = dp.init, dp.put, dp.sample(sample_batch), dp.gradient_step(gradient_step)
         no_seeds = lambda *_: _raise(ValueError("vmapped seeds need schedule.devices=1"))
         vmapped = dict(act=no_seeds, train=no_seeds, rerank=no_seeds, init=no_seeds)
     else:
         jitted = {name: jit(fn, donate_argnums=0) for name, fn in (state_fns | {"rerank": rerank}).items()}
-        init_fn, put, sample, step = jit(init), jax.device_put, jax.jit(replay_fns.sample), jax.jit(gradient_step)
+        init_fn, put, sample, step = jit(init), jax.device_put, jax.jit(sample_batch), jax.jit(gradient_step)
         vmapped = {name: jit(jax.vmap(fn), donate_argnums=0) for name, fn in
                    dict(act=state_fns["act"], train=state_fns["train"], rerank=rerank).items()}
         vmapped["init"] = jit(jax.vmap(init))

@@ -71,6 +71,15 @@ class GreedyQ:
         return self.network.apply(variables, obs, noise_key=None).q_values
 
 
+def greedy_q(config: TrainConfig, network: QNetwork, mirror: bool | None = None):
+    """The greedy policy's apply_fn of a run: `GreedyQ`, averaged over the env's mirrors (`agents.symmetry.MirroredQ`)
+    if `mirror` says so; None = as the run's `network.mirror_acting` says."""
+    from agents.symmetry import MirroredQ
+
+    mirror = config.network.mirror_acting if mirror is None else mirror
+    return MirroredQ(GreedyQ(network), config.env.params().action_set) if mirror else GreedyQ(network)
+
+
 def training_maps(config: TrainConfig):
     """(train bank, validation bank) of the mapping env: the shipped split, plus `env.generated_maps` maps
     of the learned generator in the train bank (`mapping_jax.maps.mixed_split`); (None, None) for the gridworld."""
@@ -130,8 +139,9 @@ def shape_only_maps(config: TrainConfig):
     return MapBank(jnp.full((1, x, y), config.env.params().height_range[0], jnp.int32), augment=False)
 
 
-def policy_from_run(run_dir, name: str | None = None):
-    """(Policy, EnvParams): the greedy (noise-off) Q-policy of a mapping run, for `agents.evaluation`.
+def policy_from_run(run_dir, name: str | None = None, mirror: bool | None = None):
+    """(Policy, EnvParams): the greedy (noise-off) Q-policy of a mapping run, for `agents.evaluation`;
+    `mirror` as for `greedy_q`.
 
     The Policy masks illegal actions (collision-free evaluation); the
     oscillation breaker is added by `experiments.evaluate.load_agent`.
@@ -142,7 +152,9 @@ def policy_from_run(run_dir, name: str | None = None):
     config, network, variables = load_run(run_dir)
     if config.env.kind != "mapping":
         raise ValueError(f"{run_dir} trained on the {config.env.kind} env; only mapping runs are evaluated here")
-    policy = q_policy(GreedyQ(network), variables, name=name or Path(run_dir).name)
+    mirror = config.network.mirror_acting if mirror is None else mirror
+    name = (name or Path(run_dir).name) + ("+mirror" if mirror else "")
+    policy = q_policy(greedy_q(config, network, mirror), variables, name=name)
     return policy, config.env.eval_params()
 
 
@@ -195,7 +207,7 @@ def train(config: TrainConfig, out: Path, resuming: bool, minutes: float | None 
     schedule = config.schedule
     train_maps, val_maps = training_maps(config)
     fns = make_train(config, make_env(config.env, train_maps))
-    apply_fn = GreedyQ(fns.network)
+    apply_fn = greedy_q(config, fns.network)
     evaluate = evaluate and val_maps is not None
     episode_metric = fns.env.episode_metrics[0]
 

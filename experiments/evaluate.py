@@ -34,7 +34,7 @@ from mapping_jax.types import EnvParams
 # ---------------------------------------------------------------------------
 
 
-def load_agent(spec: str, params: EnvParams, breaker: bool | None = None) -> Policy:
+def load_agent(spec: str, params: EnvParams, breaker: bool | None = None, mirror: bool | None = None) -> Policy:
     """A policy from its command-line name.
 
     Args:
@@ -43,6 +43,8 @@ def load_agent(spec: str, params: EnvParams, breaker: bool | None = None) -> Pol
       params: the env the policy will act in (a checkpoint must match its grid and actions).
       breaker: wrap with the oscillation breaker; None = the paper's protocol
         (on for trained agents, section 5.2; off for the built-in policies).
+      mirror: a trained agent's Q averaged over the map's mirrors (`agents.symmetry`); None = as its run says
+        (`network.mirror_acting`). The built-in policies ignore it.
     """
     if spec.partition("+")[0].partition(":")[0] in BUILTIN:
         policy = builtin_policy(spec, params)
@@ -56,7 +58,7 @@ def load_agent(spec: str, params: EnvParams, breaker: bool | None = None) -> Pol
         raise ValueError(f"agent {spec!r} is a file; a trained agent is given by its run directory")
     from agents.runs import policy_from_run
 
-    policy, run_params = policy_from_run(path)
+    policy, run_params = policy_from_run(path, mirror=mirror)
     for field in ("grid_shape", "action_set", "ray_accuracy", "n_beams"):
         if getattr(run_params, field) != getattr(params, field):
             raise ValueError(
@@ -111,6 +113,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument("--breaker", choices=("auto", "on", "off"), default="auto",
                         help="oscillation breaker: auto = on for trained agents only (section 5.2)")
+    parser.add_argument("--mirror", choices=("auto", "on", "off"), default="auto",
+                        help="a trained agent's Q averaged over the map's 4 mirrors: auto = as its run's "
+                             "network.mirror_acting says")
     parser.add_argument("--episode-view", type=int, default=0, help="episode shown in the trajectory/voxel plots")
     parser.add_argument("--gif", action="store_true", help="also write an animated GIF of that episode per agent")
     parser.add_argument("--chunk", type=int, default=50, help="steps per jitted scan (progress granularity)")
@@ -153,10 +158,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     maps = resolve_maps(args.maps, params)
     steps = params.max_steps if args.steps is None else args.steps
     breaker = {"auto": None, "on": True, "off": False}[args.breaker]
+    mirror = {"auto": None, "on": True, "off": False}[args.mirror]
     specs = args.compare or [args.agent]
     results, gifs = [], {}
     for spec in specs:
-        policy = load_agent(spec, params, breaker=breaker)
+        policy = load_agent(spec, params, breaker=breaker, mirror=mirror)
         r = evaluate(policy, params, maps, args.episodes, steps, args.seed,
                      chunk=args.chunk, progress=not args.no_progress)
         results.append(r)
@@ -165,6 +171,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     config = {
         "agents": specs, "preset": args.preset, "overrides": overrides, "maps": args.maps, "n_maps": int(maps.heights.shape[0]),
         "episodes": args.episodes, "steps": steps, "seed": args.seed, "breaker": args.breaker,
+        "mirror": args.mirror,
         "collision_mode": "forbid", "litter_per_map": params.litter_count,
         "belief_threshold": params.belief_threshold,
         "environment": environment(),  # what the numbers were computed with (agents.provenance)

@@ -53,7 +53,7 @@ def main(argv: list[str] | None = None) -> dict[str, np.ndarray]:
     parser.add_argument("run", help="a trained run directory (mapping env)")
     parser.add_argument("--horizon", type=int, default=4, help="the planner's horizon")
     args = parser.parse_args(argv)
-    from agents.runs import GreedyQ, load_run, validation_maps
+    from agents.runs import greedy_q, load_run, validation_maps
 
     try:
         config, network, variables = load_run(args.run)
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> dict[str, np.ndarray]:
     if config.env.kind != "mapping":
         exit_with_error(f"{args.run} trained on the {config.env.kind} env; first moves need the mapping env")
     bank = validation_maps(config)
-    q = GreedyQ(network)
+    q = greedy_q(config, network)
     result = first_moves(lambda obs: q(variables, obs[None])[0], config.env.eval_params(), bank.heights,
                          args.horizon)
     n = len(result["learner"])

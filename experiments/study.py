@@ -36,6 +36,9 @@ steps 0..400, one list per seed) in `OUT/study_curves.json`.
 `--ppo RUN ...` adds PPO runs of `experiments.train_ppo` (their own
 evaluation with the same protocol, `RUN/eval/metrics.json`) to the table and
 the plot: one row per network and PPO policy, mean +- std over the runs given.
+`--mirror` adds a row "<variant>+mirror" per variant: the same runs acting on
+Q averaged over the map's four mirrors (`agents.symmetry`, cached in
+`<run>/study_eval_mirror.json`), a test-time ensemble that needs no training.
 `--earlier CURVES` adds the learners of an earlier report's
 `study_curves.json` (rows "(earlier report)"), so a round is compared with
 the last one's finalists after their run directories are gone.
@@ -163,6 +166,9 @@ VARIANTS: dict[str, Variant] = {
     # Round 22 (one seed): it ends highest (62.7 at step 400) but finds 48.0 at step 100 (cpu_deep_short: 49.4).
     "mh_deep_long_decay": Variant("cpu_move_head", ("torso=deep", "max_steps=200", "total_env_steps=1080000",
                                                     "decay_steps=540000", "off_step=864000", "lr_final=2.5e-5")),
+    # cpu_deep_short with each sampled transition mirrored in x, y or both at random (agents.symmetry): the map's
+    # mirrors carry the env onto itself, so every stored transition stands for four (round 23).
+    "mh_deep_mirror": Variant("cpu_deep_short", ("mirror=true",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
@@ -197,10 +203,11 @@ def _litter(results) -> dict:
                 per_map=found.round().astype(int).tolist())
 
 
-def run_curve(path: Path) -> dict:
+def run_curve(path: Path, mirror: bool = False) -> dict:
     """Litter-found statistics of a run's final policy (`_litter`, cached in study_eval.json; a cache from before
-    `per_map` was kept is used as it is: delete it to evaluate again and get the standard errors)."""
-    cache = path / "study_eval.json"
+    `per_map` was kept is used as it is: delete it to evaluate again and get the standard errors). `mirror`: the
+    policy's Q averaged over the map's mirrors whatever the run's `network.mirror_acting` (study_eval_mirror.json)."""
+    cache = path / ("study_eval_mirror.json" if mirror else "study_eval.json")
     if cache.exists() and "curve" in json.loads(cache.read_text()):
         return json.loads(cache.read_text())
     from agents.evaluation import evaluate
@@ -208,7 +215,7 @@ def run_curve(path: Path) -> dict:
     from agents.runs import load_config, policy_from_run, validation_maps
 
     validation = validation_maps(load_config(path))
-    policy, params = policy_from_run(path)
+    policy, params = policy_from_run(path, mirror=True if mirror else None)
     results = evaluate(with_breaker(policy), params, validation, episodes=40, seed=0)
     metrics = [json.loads(line) for line in (path / "metrics.jsonl").read_text().splitlines()]
     record = dict(
@@ -308,9 +315,10 @@ def earlier_curves(path: Path) -> dict[str, np.ndarray]:
 
 
 def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (),
-           earlier: dict[str, np.ndarray] | None = None, planners: list[Path] = ()) -> str:
-    """Markdown table, one row per variant, PPO group and earlier learner curve (`earlier_curves`, whose runs
-    need not be here): mean +- std over its finished seeds / runs; then the baselines (BASELINES and the
+           earlier: dict[str, np.ndarray] | None = None, planners: list[Path] = (), mirror: bool = False) -> str:
+    """Markdown table, one row per variant (and with `mirror` one more, "<variant>+mirror": the same runs acting
+    on Q averaged over the map's mirrors, `run_curve`), PPO group and earlier learner curve (`earlier_curves`,
+    whose runs need not be here): mean +- std over its finished seeds / runs; then the baselines (BASELINES and the
     agents of the `planners` records, `evaluated_agents`), and each learner against each baseline
     (`agents.reports.baseline_table`)."""
     from agents.reports import baseline_table
@@ -319,18 +327,18 @@ def report(out: Path, variants: list[str], seeds: list[int], ppo: list[Path] = (
               + " | env steps | updates | train min |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     curves, per_map, first_run = {}, {}, None  # per_map: (runs, maps, T + 1) where every run has it
-    for variant in variants:
+    for variant, mirrored in [(v, m) for v in variants for m in (False, True)[:1 + mirror]]:
         paths = [run_dir(out, variant, s) for s in seeds if finished(run_dir(out, variant, s))]
-        runs = [run_curve(path) for path in paths]
+        runs = [run_curve(path, mirrored) for path in paths]
         if not runs:
             continue
-        first_run = first_run or paths[0]
-        curves[f"{variant} ({len(runs)} seeds)"] = np.array([r["curve"] for r in runs])
+        first_run, name = first_run or paths[0], variant + ("+mirror" if mirrored else "")
+        curves[f"{name} ({len(runs)} seeds)"] = np.array([r["curve"] for r in runs])
         if all("per_map" in r for r in runs):
-            per_map[f"{variant} ({len(runs)} seeds)"] = np.array([r["per_map"] for r in runs])
+            per_map[f"{name} ({len(runs)} seeds)"] = np.array([r["per_map"] for r in runs])
         cells = [_mean_std([r["litter"][str(t)] for r in runs]) for t in STEPS]
         mean = lambda key: np.mean([r[key] for r in runs])
-        lines.append(f"| {variant} | {overrides(variant)} | {len(runs)} | "
+        lines.append(f"| {name} | {overrides(variant)} | {len(runs)} | "
                      + " | ".join(cells) + f" | {mean('env_steps'):.0f} | {mean('updates'):.0f} | {mean('minutes'):.0f} |")
     for name, group in ppo_runs(list(ppo)).items():
         curves[f"{name} ({len(group['curves'])} seeds)"] = group["curves"]
@@ -395,6 +403,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="experiments.train_ppo run directories to add to the table and the plot")
     parser.add_argument("--planners", nargs="+", type=Path, default=[], metavar="METRICS",
                         help="experiments.evaluate records (metrics.json) whose agents join the baselines")
+    parser.add_argument("--mirror", action="store_true",
+                        help="also report each variant acting on Q averaged over the map's mirrors (agents.symmetry)")
     parser.add_argument("--earlier", type=Path, metavar="CURVES",
                         help="an earlier report's study_curves.json: its learners' curves join the table and the plot")
     args = parser.parse_args(argv)
@@ -412,7 +422,7 @@ def main(argv: list[str] | None = None) -> None:
     failed = [] if args.report else train_all(
         {run_dir(out, v, s): train_command(out, v, s) for v in args.variants for s in args.seeds}, args.jobs)
     earlier = earlier_curves(args.earlier) if args.earlier is not None else None
-    print(report(out, args.variants, args.seeds, args.ppo, earlier, args.planners), end="")
+    print(report(out, args.variants, args.seeds, args.ppo, earlier, args.planners, args.mirror), end="")
     exit_if_failed(failed)
 
 

@@ -129,6 +129,33 @@ def test_load_agent_names_and_errors(tmp_path):
         cli.load_agent(str(tmp_path / "file.txt"), PARAMS)
 
 
+def test_a_run_acts_mirrored_as_its_config_or_the_command_line_says(tmp_path):
+    """network.mirror_acting picks the greedy Q of `agents.runs.greedy_q`; --mirror on/off overrides it."""
+    from agents.checkpoint import save_checkpoint
+    from agents.networks import make_network
+    from agents.presets import get_config
+    from agents.runs import GreedyQ, greedy_q, load_run
+    from agents.symmetry import MirroredQ
+    from tests.conftest import init_variables
+
+    config = get_config("tiny", network=dict(mirror_acting=True))
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(config.to_json())
+    network = make_network(config.network, config.env.params().n_actions)
+    save_checkpoint(run / "policy", init_variables(network, config.env.params().obs_shape), {"iteration": 1}, tag=1)
+    large = EnvParams.large()
+    assert cli.load_agent(str(run), large).name == "run+mirror+breaker"
+    assert cli.load_agent(str(run), large, mirror=False).name == "run+breaker"
+    assert cli.build_parser().parse_args(["--agent", str(run), "--out", "x", "--mirror", "off"]).mirror == "off"
+    _, network, variables = load_run(run)
+    assert isinstance(greedy_q(config, network), MirroredQ) and isinstance(greedy_q(config, network, False), GreedyQ)
+    obs = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (1,) + large.obs_shape), jnp.float32)
+    obs = obs.at[..., 3].set(-1.0).at[0, 9, 20, 3].set(0.2)  # the agent at cell (8, 19)
+    plain, mirrored = GreedyQ(network)(variables, obs), greedy_q(config, network)(variables, obs)
+    assert plain.shape == mirrored.shape == (1, large.n_actions) and not np.allclose(plain, mirrored)
+
+
 def test_cli_writes_metrics_csv_and_plots(tmp_path):
     from PIL import Image
 

@@ -351,8 +351,9 @@ def test_gridworld_coverage_is_learned_within_seconds(trained):
 # ---------------------------------------------------------------------------
 
 
-def test_mapping_env_stores_illegal_then_legal_and_rebuilds_observations():
-    """Figure 9 on the real env: (s, a_illegal, r = -1, terminal) and (s, a_taken, r, s') share the stored s."""
+@pytest.fixture(scope="module")
+def mapping_replay():
+    """(config, env, fns, ts): the tiny mapping preset on 2 random maps after 15 blocks of random acting."""
     from mapping_jax.maps.bank import MapBank
 
     config = apply_overrides(get_config("tiny"), ["iterations_per_chunk=20", "theta_final=1.0", "off_step=none",
@@ -365,6 +366,12 @@ def test_mapping_env_stores_illegal_then_legal_and_rebuilds_observations():
     ts = fns.init(jax.random.PRNGKey(0))
     for _ in range(15):
         ts, _ = fns.act_block(ts)
+    return config, env, fns, ts
+
+
+def test_mapping_env_stores_illegal_then_legal_and_rebuilds_observations(mapping_replay):
+    """Figure 9 on the real env: (s, a_illegal, r = -1, terminal) and (s, a_taken, r, s') share the stored s."""
+    config, _, fns, ts = mapping_replay
     rows, replay = ts.replay.rows, ts.replay
     collision = np.asarray(rows.collision[:-config.replay.n_step])
     assert collision.any(), "random exploration on 4 envs should hit a border within 15 steps"
@@ -381,6 +388,26 @@ def test_mapping_env_stores_illegal_then_legal_and_rebuilds_observations():
     np.testing.assert_array_equal(np.asarray(legal.action), int(rows.action[r, b]))
     np.testing.assert_array_equal(np.asarray(illegal.obs[0]), np.asarray(legal.obs[0]))
     assert np.all(np.asarray(legal.discount) > 0) and int(rows.state.map_id[r, b]) in (0, 1)
+
+
+def test_mirrored_replay_samples_the_same_transitions_each_mirrored(mapping_replay):
+    """replay.mirror: the batch of the same key holds the same items, each mapped by one mirror of the map."""
+    from agents.symmetry import MIRRORS, mirror_observation, mirrored_actions
+
+    config, env, fns, ts = mapping_replay
+    mirrored = make_train(apply_overrides(config, ["mirror=true"]), env)
+    key, beta = jax.random.PRNGKey(5), jnp.float32(0.5)
+    plain, batch = fns.sample(key, ts.replay, beta), mirrored.sample(key, ts.replay, beta)
+    for field in ("ret", "discount", "weight", "slot"):
+        np.testing.assert_array_equal(np.asarray(getattr(batch, field)), np.asarray(getattr(plain, field)))
+    table, used = mirrored_actions(config.env.params().action_set), set()
+    for i in range(config.replay.batch_size):
+        g = next(g for g, flips in enumerate(MIRRORS)
+                 if np.array_equal(mirror_observation(plain.obs[i:i + 1], *flips)[0], batch.obs[i]))
+        np.testing.assert_array_equal(mirror_observation(plain.next_obs[i:i + 1], *MIRRORS[g])[0], batch.next_obs[i])
+        assert int(batch.action[i]) == table[g, int(plain.action[i])]
+        used.add(g)
+    assert len(used) > 1
 
 
 def test_demo_envs_act_by_the_planner_and_renew_its_carry_each_episode():

@@ -119,9 +119,15 @@ def test_report_means_over_seeds_with_the_baselines_and_a_plot(tmp_path):
         litter = {str(t): curve(scale)[t] for t in study.STEPS}
         (path / "study_eval.json").write_text(json.dumps(
             dict(env_steps=720_000, updates=1000 + seed, minutes=90.0, litter=litter, curve=curve(scale))))
+        mirrored = {str(t): curve(scale + 4.0)[t] for t in study.STEPS}  # the same runs acting mirrored
+        (path / "study_eval_mirror.json").write_text(json.dumps(
+            dict(env_steps=720_000, updates=1000 + seed, minutes=90.0, litter=mirrored, curve=curve(scale + 4.0))))
     (tmp_path / "baselines.json").write_text(json.dumps(
         {name: dict(litter={str(t): 1.0 for t in study.STEPS}, curve=curve(10.0)) for name in study.BASELINES}))
+    mirror_rows = study.report(tmp_path, ["cpu_value"], [0, 1], mirror=True)
+    assert "| cpu_value+mirror | cpu_value preset | 2 | 3.4 ± 0.6 |" in mirror_rows and "| cpu_value | " in mirror_rows
     text = study.report(tmp_path, ["cpu_value", "ego_value"], [0, 1])
+    assert "+mirror" not in text
     assert "| cpu_value | cpu_value preset | 2 | 3.1 ± 0.6 | 6.2 ± 1.2 | 12.5 ± 2.5 |" in text
     assert "| 720000 | 1000 | 90 |" in text  # mean updates 1000.5 rounds to even
     assert "| (baseline) planner | – | – | 1.0 |" in text and "ego_value" not in text.split("Validation")[0]
