@@ -19,7 +19,8 @@ with that value map at every pose within two moves (`agents.views.pose_values`);
 for litter only (no entropy term); `cpu_move_head`, `cpu_no_entropy` with a move head shared by all
 moves and its parameters' moving average as the policy; `cpu_short_episodes`, `cpu_move_head` trained on
 200-step episodes, the learning study's best after 50 steps; `cpu_deep`, `cpu_move_head` with the deep
-torso; `cpu_deep_short`, `cpu_deep` on 200-step episodes, the study's best; `tiny`
+torso; `cpu_deep_short`, `cpu_deep` on 200-step episodes; `cpu_mirror`, `cpu_deep_short` with
+the map's mirrors in replay and acting, the study's best; `tiny`
 (seconds: tests and smoke runs) and `coverage` (the 2D coverage gridworld of
 section 4, Figures 7-8).
 """
@@ -133,6 +134,11 @@ PRESETS: dict[str, TrainConfig] = {
     # cpu_deep trained on 200-step episodes (as cpu_short_episodes): the study's mh_deep_ep200 (rounds 17-20), the
     # best 3-seed mean at every reported step and behind some planner at the fewest steps 25-400 (135 of 376).
     "cpu_deep_short": _with(_CPU_MOVE_HEAD, network=dict(torso="deep"), env=dict(max_steps=200)),
+    # cpu_deep_short with the map's mirrors (agents.symmetry): each sampled transition mirrored at random, and the
+    # greedy policy acting on Q averaged over the four mirrors (which training never reads). The study's
+    # mh_deep_mirror acting mirrored (round 23): behind some planner at the fewest steps 25-400.
+    "cpu_mirror": _with(_CPU_MOVE_HEAD, network=dict(torso="deep", mirror_acting=True), env=dict(max_steps=200),
+                        replay=dict(mirror=True)),
     # A few seconds of training: tests and smoke runs.
     "tiny": TrainConfig(
         env=EnvConfig(preset="large", collision_free=True),

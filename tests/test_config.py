@@ -235,6 +235,17 @@ def test_study_finalist_presets_are_their_study_variants(name, variant):
     assert dataclasses.replace(apply_overrides(get_config(preset), sets), name=name) == get_config(name)
 
 
+def test_cpu_mirror_trains_the_study_variant_and_acts_mirrored():
+    """`--config cpu_mirror` trains mh_deep_mirror's runs; it differs in what training never reads, the acting."""
+    from experiments.study import VARIANTS
+
+    preset, sets = VARIANTS["mh_deep_mirror"]
+    config = get_config("cpu_mirror")
+    assert config.network.mirror_acting and config.replay.mirror
+    trained = dataclasses.replace(config, name=preset, network=dataclasses.replace(config.network, mirror_acting=False))
+    assert trained == dataclasses.replace(apply_overrides(get_config(preset), sets), name=preset)
+
+
 def test_cpu_stack_is_cpu_pose_with_gamma_095_and_150_generated_maps():
     pose, stack = get_config("cpu_pose"), get_config("cpu_stack")
     assert pose.network.pose_radius == 2 and pose.network.move_values and stack.network == pose.network
