@@ -84,7 +84,7 @@ def mirrored_actions(action_set: str) -> np.ndarray:
     ValueError for an action set that is not planar (its turns change the attitude).
     """
     if action_set not in PLANAR:
-        raise ValueError(f"mirrored acting needs a planar action set (planar4, planar8), got {action_set!r}")
+        raise ValueError(f"the map's mirrors need a planar action set (planar4, planar8), got {action_set!r}")
     moves = [tuple(m) for m in action_table_numpy(action_set)[0].tolist()]
     signs = [(-1 if fx else 1, -1 if fy else 1) for fx, fy in MIRRORS]
     return np.array([[moves.index((sx * dx, sy * dy, dz)) for dx, dy, dz in moves] for sx, sy in signs], np.int32)
