@@ -114,6 +114,20 @@ def make_optimizer(config: OptimiserConfig, total_updates: int) -> optax.Gradien
     return adam
 
 
+Sampler = Callable[[Array, Any, Array], Batch]  # (key, replay, beta) -> Batch
+
+
+def with_mirrors(sample: Sampler, env: LearnerEnv) -> Sampler:
+    """`sample(key, replay, beta)` whose batches have each transition mapped by a random symmetry of the env
+    (`LearnerEnv.mirror`, drawn from a key of its own: the sampled items are those of `sample`)."""
+    def mirrored(key: Array, replay: Any, beta: Array) -> Batch:
+        batch = sample(key, replay, beta)
+        obs, action, next_obs = env.mirror(jax.random.fold_in(key, 1), batch.obs, batch.action, batch.next_obs)
+        return batch._replace(obs=obs, action=action, next_obs=next_obs)
+
+    return mirrored
+
+
 def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None,
                compiler_options: dict[str, Any] | None = None) -> TrainFns:
     """Build the jitted init / block / chunk functions of `config` on `env`.
@@ -135,6 +149,7 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None,
     network = make_network(net_config, env.num_actions, config.env.network_env_params())
     optimizer = make_optimizer(optimiser, schedule.total_updates)
     replay_fns = make_replay(config, env)
+    sample_batch = with_mirrors(replay_fns.sample, env) if config.replay.mirror else replay_fns.sample
     support = categorical_support(net_config.num_atoms, net_config.v_min, net_config.v_max)
     theta0 = env.initial_entropy if config.exploration.theta0 is None else config.exploration.theta0
     rank_mode = config.replay.scheme == "rank"
@@ -200,15 +215,6 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None,
                         iteration=ts.iteration + 1, episode_return=jnp.where(done, 0.0, episode_return),
                         demo_carry=None if demos is None else demos.refresh(ts.demo_carry, next_env, done))
         return ts, metrics
-
-    # ---- one minibatch ------------------------------------------------------------------------
-    def sample_batch(key: Array, replay, beta: Array) -> Batch:
-        """A minibatch; with `replay.mirror` each transition mapped by a random symmetry of the env (its own key)."""
-        batch = replay_fns.sample(key, replay, beta)
-        if not config.replay.mirror:
-            return batch
-        obs, action, next_obs = env.mirror(jax.random.fold_in(key, 1), batch.obs, batch.action, batch.next_obs)
-        return batch._replace(obs=obs, action=action, next_obs=next_obs)
 
     # ---- one gradient update ------------------------------------------------------------------
     has_spectral = "spectral" in jax.eval_shape(init, jax.random.PRNGKey(0)).variables
