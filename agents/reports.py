@@ -18,16 +18,17 @@ from agents.evaluation import EARLY_STEP, Results
 
 def table(results: Sequence[Results]) -> str:
     """Table 1 as text: litter found after 50 steps and at the end (mean, std, min, max, % of total)."""
+    width = max([24, *(len(r.name) for r in results)])  # the agents' column
     header = (
-        f"{'agent':<24} | {'after 50 steps':^34} | {'at the end':^40} | {'FP':>4}\n"
-        f"{'':<24} | {'mean':>6} {'std':>6} {'min':>4} {'max':>4} {'%':>5}     "
+        f"{'agent':<{width}} | {'after 50 steps':^34} | {'at the end':^40} | {'FP':>4}\n"
+        f"{'':<{width}} | {'mean':>6} {'std':>6} {'min':>4} {'max':>4} {'%':>5}     "
         f"| {'step':>5} {'mean':>6} {'std':>6} {'min':>4} {'max':>4} {'%':>5}     | {'end':>4}"
     )
     lines = [header, "-" * len(header.splitlines()[1])]
     for r in results:
         a, e = r.row(EARLY_STEP), r.row(r.steps)
         lines.append(
-            f"{r.name:<24} | {a['mean']:6.1f} {a['std']:6.1f} {a['min']:4d} {a['max']:4d} {a['percent']:4.0f}%     "
+            f"{r.name:<{width}} | {a['mean']:6.1f} {a['std']:6.1f} {a['min']:4d} {a['max']:4d} {a['percent']:4.0f}%     "
             f"| {e['step']:5d} {e['mean']:6.1f} {e['std']:6.1f} {e['min']:4d} {e['max']:4d} {e['percent']:4.0f}%     "
             f"| {e['false_positives']:4.2f}"
         )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -105,6 +106,8 @@ def test_results_shapes_and_summary(maps):
     assert s["end"]["min"] == r.litter_found[:, -1].min()
     text = table([r])
     assert "random" in text and f"{s['end']['mean']:.1f}" in text
+    long = table([r, dataclasses.replace(r, name="a_run_directory_s0+mirror+breaker")]).splitlines()
+    assert len({line.index("|") for line in long if "|" in line}) == 1, "the agents' column fits the longest name"
 
 
 def test_protocol_forbids_collisions(maps):
