@@ -152,9 +152,11 @@ def policy_from_run(run_dir, name: str | None = None, mirror: bool | None = None
     config, network, variables = load_run(run_dir)
     if config.env.kind != "mapping":
         raise ValueError(f"{run_dir} trained on the {config.env.kind} env; only mapping runs are evaluated here")
-    mirror = config.network.mirror_acting if mirror is None else mirror
-    name = (name or Path(run_dir).name) + ("+mirror" if mirror else "")
-    policy = q_policy(greedy_q(config, network, mirror), variables, name=name)
+    from agents.symmetry import MirroredQ
+
+    apply_fn = greedy_q(config, network, mirror)
+    name = (name or Path(run_dir).name) + ("+mirror" if isinstance(apply_fn, MirroredQ) else "")
+    policy = q_policy(apply_fn, variables, name=name)
     return policy, config.env.eval_params()
 
 

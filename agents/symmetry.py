@@ -40,15 +40,18 @@ MIRRORS = ((False, False), (True, False), (False, True), (True, True))  # (flip 
 PLANAR = ("planar4", "planar8")  # the action sets whose moves keep the attitude the identity
 
 
-def mirror_observation(obs: Array, flip_x: bool, flip_y: bool) -> Array:
+def mirror_observation(obs: Array, g) -> Array:
     """(M, X+2, Y+2, 5) observations -> the observations of the mirrored states (planar action sets).
 
+    g: () or (M,) int, each observation's mirror as an index into `MIRRORS`.
     Height, belief, entropy and position channels are flipped with the map
     (the padding ring flips onto itself); the rotation channel is rebuilt
     (`_identity_attitude`).
     """
-    axes = tuple(axis for axis, flip in ((1, flip_x), (2, flip_y)) if flip)
-    return _identity_attitude(jnp.flip(obs[..., :4], axis=axes) if axes else obs[..., :4])
+    g = jnp.broadcast_to(jnp.asarray(g), obs.shape[:1])[:, None, None, None]
+    maps = obs[..., :4]
+    maps = jnp.where(g % 2 == 1, jnp.flip(maps, axis=1), maps)  # MIRRORS[g][0]: flip x
+    return _identity_attitude(jnp.where(g >= 2, jnp.flip(maps, axis=2), maps))  # MIRRORS[g][1]: flip y
 
 
 def _identity_attitude(maps: Array) -> Array:
@@ -68,14 +71,8 @@ def mirror_transitions(key: Array, obs: Array, action: Array, next_obs: Array, a
     mirror of `MIRRORS`: an augmentation of sampled replay (`agents.config.ReplayConfig.mirror`), whose
     rewards, discounts and returns a mirror leaves as they are. Returns (obs, action, next_obs)."""
     g = jax.random.randint(key, action.shape, 0, len(MIRRORS))
-    flip_x, flip_y = g % 2 == 1, g >= 2  # MIRRORS[g]
-
-    def mirror(o: Array) -> Array:
-        maps = o[..., :4]
-        maps = jnp.where(flip_x[:, None, None, None], jnp.flip(maps, axis=1), maps)
-        return _identity_attitude(jnp.where(flip_y[:, None, None, None], jnp.flip(maps, axis=2), maps))
-
-    return mirror(obs), jnp.asarray(mirrored_actions(action_set))[g, action], mirror(next_obs)
+    action = jnp.asarray(mirrored_actions(action_set))[g, action]
+    return mirror_observation(obs, g), action, mirror_observation(next_obs, g)
 
 
 def mirrored_actions(action_set: str) -> np.ndarray:
@@ -102,7 +99,8 @@ class MirroredQ:
         self.actions = mirrored_actions(action_set)
 
     def __call__(self, variables: Any, obs: Array) -> Array:
-        mirrored = jnp.concatenate([mirror_observation(obs, fx, fy) for fx, fy in MIRRORS])  # (4M, ...)
+        g = jnp.repeat(jnp.arange(len(MIRRORS)), obs.shape[0])
+        mirrored = mirror_observation(jnp.concatenate([obs] * len(MIRRORS)), g)  # (4M, ...), mirror g in block g
         q = self.apply_fn(variables, mirrored).reshape((len(MIRRORS),) + obs.shape[:1] + (-1,))  # (4, M, A)
         return jnp.mean(jnp.stack([q[g][:, self.actions[g]] for g in range(len(MIRRORS))]), axis=0)
 

@@ -402,9 +402,9 @@ def test_mirrored_replay_samples_the_same_transitions_each_mirrored(mapping_repl
         np.testing.assert_array_equal(np.asarray(getattr(batch, field)), np.asarray(getattr(plain, field)))
     table, used = mirrored_actions(config.env.params().action_set), set()
     for i in range(config.replay.batch_size):
-        g = next(g for g, flips in enumerate(MIRRORS)
-                 if np.array_equal(mirror_observation(plain.obs[i:i + 1], *flips)[0], batch.obs[i]))
-        np.testing.assert_array_equal(mirror_observation(plain.next_obs[i:i + 1], *MIRRORS[g])[0], batch.next_obs[i])
+        g = next(g for g in range(len(MIRRORS))
+                 if np.array_equal(mirror_observation(plain.obs[i:i + 1], g)[0], batch.obs[i]))
+        np.testing.assert_array_equal(mirror_observation(plain.next_obs[i:i + 1], g)[0], batch.next_obs[i])
         assert int(batch.action[i]) == table[g, int(plain.action[i])]
         used.add(g)
     assert len(used) > 1

@@ -43,10 +43,9 @@ def walked():
 @pytest.mark.parametrize("g", range(4))
 def test_mirroring_the_observation_equals_observing_the_mirrored_state(walked, g):
     params, states = walked
-    flip_x, flip_y = MIRRORS[g]
-    direct = jax.vmap(lambda s: observe(mirrored_state(s, params, flip_x, flip_y), params))(states)
+    direct = jax.vmap(lambda s: observe(mirrored_state(s, params, *MIRRORS[g]), params))(states)
     obs = jax.vmap(lambda s: observe(s, params))(states)
-    np.testing.assert_array_equal(np.asarray(mirror_observation(obs, flip_x, flip_y)), np.asarray(direct))
+    np.testing.assert_array_equal(np.asarray(mirror_observation(obs, g)), np.asarray(direct))
 
 
 @pytest.mark.parametrize("g", range(4))
@@ -108,8 +107,8 @@ def test_mirrored_q_is_mirror_invariant_and_leaves_an_invariant_q_as_it_is(walke
     skewed = lambda w, o: jnp.tanh(o.reshape(o.shape[0], -1) @ w)  # no symmetry at all
     q = MirroredQ(skewed, params.action_set)
     base = np.asarray(q(weights, obs))
-    for g, (flip_x, flip_y) in enumerate(MIRRORS):
-        mirrored = np.asarray(q(weights, mirror_observation(obs, flip_x, flip_y)))
+    for g in range(len(MIRRORS)):
+        mirrored = np.asarray(q(weights, mirror_observation(obs, g)))
         np.testing.assert_allclose(mirrored[:, table[g]], base, rtol=1e-5, atol=1e-6)
     assert not np.allclose(np.asarray(skewed(weights, obs)), base, atol=1e-3), "averaging should change a skewed Q"
 
