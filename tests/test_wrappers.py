@@ -24,7 +24,8 @@ def maps() -> MapBank:
 
 
 def test_check_env_passes(maps):
-    env = wrappers.UnderwaterMappingEnv(maps=maps, render_mode="rgb_array", **OPTIONS)
+    # made through the registry, so that the env has a spec and check_env also tries the other render modes
+    env = gymnasium.make(wrappers.ENV_ID, maps=maps, render_mode="rgb_array", **OPTIONS).unwrapped
     check_env(env, skip_render_check=False)
     assert env.observation_space.shape == env.params.obs_shape == (12, 12, 5)
     assert env.observation_space.dtype == np.float32
@@ -192,6 +193,9 @@ def test_vector_env_equals_single_envs_with_next_step_autoreset(maps):
     envs.close()
 
 
+# gymnasium's own warnings when DtypeObservation casts our float32 Box to float64 and RescaleObservation back
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning",
+                            "ignore:.*Box (low|high)'s precision lowered:UserWarning")
 def test_gymnasium_vector_wrappers_work(maps):
     from gymnasium.wrappers import vector as vw
 
