@@ -169,6 +169,9 @@ VARIANTS: dict[str, Variant] = {
     # cpu_deep_short with each sampled transition mirrored in x, y or both at random (agents.symmetry): the map's
     # mirrors carry the env onto itself, so every stored transition stands for four (round 23).
     "mh_deep_mirror": Variant("cpu_deep_short", ("mirror=true",)),
+    # cpu_mirror on round 21's schedule (1.5x the env steps, exploration stretched with them): the longer runs of
+    # rounds 21-22 (one seed each) drew level with the horizon-4 planner from step 25-30, cpu_mirror from step 40.
+    "mh_mirror_long": Variant("cpu_mirror", ("total_env_steps=1080000", "decay_steps=540000", "off_step=864000")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
