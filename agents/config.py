@@ -298,6 +298,7 @@ class ExplorationConfig(_Part):
     noisy_acting_off: bool = True  # Rainbow: act with the mean weights once exploration is off
     demo_envs: int = 0  # the first k training envs act by the env's expert (agents.demos), not the network
     demo_horizon: int = 2  # the expert's planning horizon (the mapping env's: agents.planner)
+    mirrored: bool = False  # the training envs act on Q averaged over the env's mirrors (network.mirror_acting's)
 
     def rules(self):
         return [
@@ -410,8 +411,9 @@ class TrainConfig:
              f"learning_starts={schedule.learning_starts} exceeds buffer_size={replay.buffer_size}"),
             (self.exploration.demo_envs < schedule.num_envs,
              f"demo_envs={self.exploration.demo_envs} must leave the network some of the num_envs={schedule.num_envs}"),
-            (env.kind == "mapping" or not (self.network.mirror_acting or replay.mirror),
-             f"network.mirror_acting and replay.mirror need the mapping env's mirrors, got kind={env.kind!r}"),
+            (env.kind == "mapping" or not (self.network.mirror_acting or replay.mirror or self.exploration.mirrored),
+             "network.mirror_acting, replay.mirror and exploration.mirrored need the mapping env's mirrors, "
+             f"got kind={env.kind!r}"),
             (self.exploration.demo_envs == 0 or schedule.devices == 1,
              f"demo_envs needs devices=1, got devices={schedule.devices}"),
         ]

@@ -48,6 +48,9 @@ class LearnerEnv(NamedTuple):
     # (key, obs (M, ...), action (M,), next_obs) -> the same, each transition mapped by a random symmetry of the env
     # (None: none known); `agents.config.ReplayConfig.mirror` applies it to every sampled batch
     mirror: Callable[[Array, Array, Array, Array], tuple[Array, Array, Array]] | None = None
+    # q_fn (obs (M, ...) -> (M, A) Q-values) -> the same averaged over the env's symmetries (None: none known);
+    # `agents.config.ExplorationConfig.mirrored` acts on it in the training envs
+    mirror_q: Callable[[Callable[[Array], Array]], Callable[[Array], Array]] | None = None
 
 
 def make_env(config: EnvConfig, maps: Any = None) -> LearnerEnv:
@@ -124,7 +127,7 @@ def mapping_env(config: EnvConfig, maps: Any) -> LearnerEnv:
     """
     from agents.demos import Expert
     from agents.planner import planner_policy
-    from agents.symmetry import PLANAR, mirror_transitions
+    from agents.symmetry import PLANAR, MirroredQ, mirror_transitions
     from mapping_jax.env import legal_action_mask, reset, step_auto_reset
     from mapping_jax.maps.bank import validate_source
     from mapping_jax.observation import observe
@@ -171,6 +174,8 @@ def mapping_env(config: EnvConfig, maps: Any) -> LearnerEnv:
         expand=expand,
         expert=expert,
         mirror=(lambda key, obs, action, next_obs: mirror_transitions(key, obs, action, next_obs, params.action_set))
+        if params.action_set in PLANAR else None,
+        mirror_q=(lambda q_fn: lambda obs: MirroredQ(lambda _, o: q_fn(o), params.action_set)(None, obs))
         if params.action_set in PLANAR else None,
     )
 

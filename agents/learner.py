@@ -191,8 +191,10 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None,
     def iteration(ts: TrainState) -> tuple[TrainState, dict[str, Array]]:
         key, key_act, key_step = jax.random.split(ts.key, 3)
         obs = jax.vmap(env.observe)(ts.env_state)
+        q_of = lambda k: lambda o: q_out(ts.variables, o, k).q_values  # noise key -> (obs -> Q)
+        q_fn = (lambda k: env.mirror_q(q_of(k))(obs)) if config.exploration.mirrored else (lambda k: q_of(k)(obs))
         action, eps = exploration.act(
-            key_act, config.exploration, theta0, lambda k: q_out(ts.variables, obs, k).q_values, net_config.rainbow,
+            key_act, config.exploration, theta0, q_fn, net_config.rainbow,
             ts.env_steps, jax.vmap(env.entropy)(ts.env_state), env.num_actions,
             shard=(first_env(), num_envs) if sharded else None)
         if demos is not None:  # the first envs act by the expert (a key of their own: the others' stay as they were)

@@ -11,9 +11,10 @@ wide about one axis, the L rays narrow about the other.
 So the optimal Q satisfies Q(g s, g a) = Q(s, a) for each mirror g; a
 learned Q does so only approximately. Two uses:
 
-* `MirroredQ`, acting (`agents.config.NetworkConfig.mirror_acting`): the four
-  estimates averaged, a test-time ensemble that costs one batch of 4 M
-  observations per call and no training,
+* `MirroredQ`, acting (`agents.config.NetworkConfig.mirror_acting`; in the
+  training envs too with `ExplorationConfig.mirrored`): the four estimates
+  averaged, a test-time ensemble that costs one batch of 4 M observations per
+  call and no training,
 
       Q_mirror(s, a) = 1/4 sum_g Q(g s, g a);
 

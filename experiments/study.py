@@ -173,6 +173,9 @@ VARIANTS: dict[str, Variant] = {
     # rounds 21-22 (one seed each) drew level with the horizon-4 planner from step 25-30, cpu_mirror from step 40.
     # Round 24, seed 0: no better (30.0 after 50 steps, behind some planner at 126 steps against cpu_mirror's 66-114).
     "mh_mirror_long": Variant("cpu_mirror", ("total_env_steps=1080000", "decay_steps=540000", "off_step=864000")),
+    # cpu_mirror with the training envs acting on the mirror-averaged Q too (exploration.mirrored): the replay then
+    # holds the moves of the policy validation plays rather than of one of its four estimates (round 25).
+    "mh_mirror_explore": Variant("cpu_mirror", ("mirrored=true",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)

@@ -134,9 +134,9 @@ def test_each_agent_centred_view_needs_its_env():
         NetworkConfig(pose_radius=2)
     with pytest.raises(ValueError, match="move_head needs view='egocentric_value', got view='egocentric'"):
         NetworkConfig(view="egocentric", move_head=True)
-    for part, field in (("network", "mirror_acting"), ("replay", "mirror")):
-        with pytest.raises(ValueError, match="mirror_acting and replay.mirror need the mapping env's mirrors, "
-                                             "got kind='coverage'"):
+    for part, field in (("network", "mirror_acting"), ("replay", "mirror"), ("exploration", "mirrored")):
+        with pytest.raises(ValueError, match="mirror_acting, replay.mirror and exploration.mirrored need the mapping "
+                                             "env's mirrors, got kind='coverage'"):
             get_config("coverage", **{part: {field: True}})
         assert getattr(getattr(get_config("cpu", **{part: {field: True}}), part), field)
 

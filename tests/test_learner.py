@@ -410,6 +410,24 @@ def test_mirrored_replay_samples_the_same_transitions_each_mirrored(mapping_repl
     assert len(used) > 1
 
 
+def test_mirrored_exploration_acts_on_the_mirror_averaged_q(mapping_replay):
+    """exploration.mirrored: with exploration off, each training env takes the argmax of Q averaged over the map's
+    mirrors (`agents.symmetry.MirroredQ`), not that of the plain Q."""
+    from agents.symmetry import MirroredQ
+
+    config, env, _, _ = mapping_replay
+    config = apply_overrides(config, ["off_step=1", "num_envs=16", "mirrored=true"])
+    fns = make_train(config, env)
+    ts = fns.init(jax.random.PRNGKey(2))
+    ts = ts.replace(env_steps=jnp.int32(10))  # past off_step: no epsilon, no acting noise
+    obs = jax.vmap(env.observe)(ts.env_state)
+    best = lambda q_fn: np.argmax(np.asarray(q_fn(ts.variables, obs)), axis=-1)
+    mirrored, plain = best(MirroredQ(fns.greedy_q, config.env.params().action_set)), best(fns.greedy_q)
+    rows = fns.act_block(ts)[0].replay.rows  # (act_block donates ts)
+    np.testing.assert_array_equal(np.where(rows.collision[0], rows.illegal_action[0], rows.action[0]), mirrored)
+    assert not np.array_equal(mirrored, plain), "the mirror average should change some first move"
+
+
 def test_demo_envs_act_by_the_planner_and_renew_its_carry_each_episode():
     """exploration.demo_envs = 2: the first two envs take the planner's best action (its score is the maximum of
     `planner_scores` at the state acted in), the others the network's; the expert's per-episode carry is the
