@@ -140,6 +140,13 @@ def make_train(config: TrainConfig, env: LearnerEnv, scan: bool | None = None,
     optimisation elsewhere (the test suite, tests/conftest.py).
     """
     schedule, optimiser, net_config = config.schedule, config.optimiser, config.network
+    unmirrored = [switch for switch, on, part in (("replay.mirror", config.replay.mirror, env.mirror),
+                                                  ("exploration.mirrored", config.exploration.mirrored, env.mirror_q))
+                  if on and part is None]
+    if unmirrored:
+        verb = "need" if len(unmirrored) > 1 else "needs"
+        raise ValueError(f"{' and '.join(unmirrored)} {verb} the env's mirrors (LearnerEnv.mirror, mirror_q); this env "
+                         "has none (the mapping env has them for the planar action sets)")
     num_envs, devices = schedule.num_envs, schedule.devices
     sharded = devices > 1
     local_envs = num_envs // devices  # envs per device

@@ -175,7 +175,11 @@ VARIANTS: dict[str, Variant] = {
     "mh_mirror_long": Variant("cpu_mirror", ("total_env_steps=1080000", "decay_steps=540000", "off_step=864000")),
     # cpu_mirror with the training envs acting on the mirror-averaged Q too (exploration.mirrored): the replay then
     # holds the moves of the policy validation plays rather than of one of its four estimates (round 25).
+    # Round 25, two seeds: 29.7 after 50 steps, 0.3-0.7 below cpu_mirror over steps 25-66 on both, 0.1-0.2 above at 400.
     "mh_mirror_explore": Variant("cpu_mirror", ("mirrored=true",)),
+    # cpu_mirror with a shorter horizon, gamma 0.8 (about 5 moves, the planners' 3-4 with discount 0.9): gamma
+    # 0.97 -> 0.95 -> 0.9 each gained early (rounds 6-7), and the gaps left to the planners are all before step 140.
+    "mh_mirror_g80": Variant("cpu_mirror", ("gamma=0.8",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)

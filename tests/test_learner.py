@@ -428,6 +428,16 @@ def test_mirrored_exploration_acts_on_the_mirror_averaged_q(mapping_replay):
     assert not np.array_equal(mirrored, plain), "the mirror average should change some first move"
 
 
+def test_mirror_switches_on_an_env_without_mirrors_are_refused_by_name(mapping_replay):
+    """An env that knows no mirrors (LearnerEnv.mirror / mirror_q None) makes the switches an error of ours."""
+    config, env, _, _ = mapping_replay
+    bare = env._replace(mirror=None, mirror_q=None)
+    with pytest.raises(ValueError, match=r"^replay.mirror and exploration.mirrored need the env's mirrors"):
+        make_train(apply_overrides(config, ["mirror=true", "mirrored=true"]), bare)
+    with pytest.raises(ValueError, match=r"^exploration.mirrored needs the env's mirrors"):
+        make_train(apply_overrides(config, ["mirrored=true"]), env._replace(mirror_q=None))
+
+
 def test_demo_envs_act_by_the_planner_and_renew_its_carry_each_episode():
     """exploration.demo_envs = 2: the first two envs take the planner's best action (its score is the maximum of
     `planner_scores` at the state acted in), the others the network's; the expert's per-episode carry is the
