@@ -179,7 +179,10 @@ VARIANTS: dict[str, Variant] = {
     "mh_mirror_explore": Variant("cpu_mirror", ("mirrored=true",)),
     # cpu_mirror with a shorter horizon, gamma 0.8 (about 5 moves, the planners' 3-4 with discount 0.9): gamma
     # 0.97 -> 0.95 -> 0.9 each gained early (rounds 6-7), and the gaps left to the planners are all before step 140.
+    # Round 26, seed 0: below all four cpu_mirror seeds at every step from 25 to 400 (28.7 after 50 steps, 62.1 at 400).
     "mh_mirror_g80": Variant("cpu_mirror", ("gamma=0.8",)),
+    # The other side of gamma 0.9 on this preset (0.9 was chosen on the shallow cpu_stack, round 7).
+    "mh_mirror_g95": Variant("cpu_mirror", ("gamma=0.95",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
