@@ -158,6 +158,7 @@ def mapping_env(config: EnvConfig, maps: Any) -> LearnerEnv:
                       act=lambda key, state, carry: planner.act(key, None, state, carry, params)[0])
 
     size_x, size_y, _ = params.grid_shape
+    planar = params.action_set in PLANAR  # the map's mirrors are symmetries of the env (agents.symmetry)
     return LearnerEnv(
         obs_shape=params.obs_shape,
         num_actions=params.n_actions,
@@ -174,9 +175,9 @@ def mapping_env(config: EnvConfig, maps: Any) -> LearnerEnv:
         expand=expand,
         expert=expert,
         mirror=(lambda key, obs, action, next_obs: mirror_transitions(key, obs, action, next_obs, params.action_set))
-        if params.action_set in PLANAR else None,
+        if planar else None,
         mirror_q=(lambda q_fn: lambda obs: MirroredQ(lambda _, o: q_fn(o), params.action_set)(None, obs))
-        if params.action_set in PLANAR else None,
+        if planar else None,
     )
 
 
