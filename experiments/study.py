@@ -182,7 +182,11 @@ VARIANTS: dict[str, Variant] = {
     # Round 26, seed 0: below all four cpu_mirror seeds at every step from 25 to 400 (28.7 after 50 steps, 62.1 at 400).
     "mh_mirror_g80": Variant("cpu_mirror", ("gamma=0.8",)),
     # The other side of gamma 0.9 on this preset (0.9 was chosen on the shallow cpu_stack, round 7).
+    # Round 27, seed 0: 30.0 after 50 steps, but below all four cpu_mirror seeds from step 250 on (62.4 at 400).
     "mh_mirror_g95": Variant("cpu_mirror", ("gamma=0.95",)),
+    # cpu_mirror on 3/4 of its env steps, exploration scaled with them: its seeds' validations level off by 500k,
+    # and 3/4 of the time would bring a seed under two hours on the slowest instance seen (about 2.5 h there).
+    "mh_mirror_540k": Variant("cpu_mirror", ("total_env_steps=540000", "decay_steps=270000", "off_step=432000")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
