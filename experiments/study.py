@@ -186,7 +186,7 @@ VARIANTS: dict[str, Variant] = {
     "mh_mirror_g95": Variant("cpu_mirror", ("gamma=0.95",)),
     # cpu_mirror on 3/4 of its env steps, exploration scaled with them: its seeds' validations level off by 500k,
     # and 3/4 of the time would bring a seed under two hours on the slowest instance seen (about 2.5 h there).
-    # Round 28, seed 0 (51 min): 29.1 after 50 steps, below all four cpu_mirror seeds at every step from 25 to 66.
+    # Round 28, two seeds (51-56 min): 29.4 after 50 steps, both below cpu_mirror over every range of steps.
     "mh_mirror_540k": Variant("cpu_mirror", ("total_env_steps=540000", "decay_steps=270000", "off_step=432000")),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
