@@ -188,6 +188,10 @@ VARIANTS: dict[str, Variant] = {
     # and 3/4 of the time would bring a seed under two hours on the slowest instance seen (about 2.5 h there).
     # Round 28, two seeds (51-56 min): 29.4 after 50 steps, both below cpu_mirror over every range of steps.
     "mh_mirror_540k": Variant("cpu_mirror", ("total_env_steps=540000", "decay_steps=270000", "off_step=432000")),
+    # cpu_mirror with the target network copied every 500 updates instead of 1000 (a knob no round had varied): with
+    # gamma 0.9 and 3-step returns a value crosses its ~10-move horizon in 3-4 target copies, so halving the period
+    # halves the updates that the first moves' targets wait on (the gaps left are all in the first 140 steps).
+    "mh_mirror_tu500": Variant("cpu_mirror", ("target_update_period=500",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
