@@ -54,7 +54,7 @@ def mirror_observation(obs: Array, g) -> Array:
     maps = jnp.where(g % 2 == 1, jnp.flip(maps, axis=1), maps)  # MIRRORS[g][0]: flip x
     mirrored = _identity_attitude(jnp.where(g >= 2, jnp.flip(maps, axis=2), maps))  # MIRRORS[g][1]: flip y
     # Computed once, into a buffer of its own: left to fuse, XLA recomputed the flips inside each of the network's
-    # consumers of the observation (`cpu_mirror`'s learning block took 1.12x as long, `MirroredQ` 1.3x, on the
+    # consumers of the observation (`cpu_mirror`'s learning block took 1.11x as long, `MirroredQ` 1.3x, on the
     # CPU; the values are the same bit for bit either way).
     return jax.lax.optimization_barrier(mirrored)
 
