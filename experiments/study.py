@@ -191,7 +191,7 @@ VARIANTS: dict[str, Variant] = {
     # cpu_mirror with the target network copied every 500 updates instead of 1000 (a knob no round had varied): with
     # gamma 0.9 and 3-step returns a value crosses its ~10-move horizon in 3-4 target copies, so halving the period
     # halves the updates that the first moves' targets wait on (the gaps left are all in the first 140 steps).
-    # Round 29, seed 0: validations ahead of every earlier run's, but the final policy is below cpu_mirror's mean
+    # Round 29, seed 0: the highest validation of any run at 600k, but the final policy is below cpu_mirror's mean
     # over every range of steps (30.3 after 50 steps, 48.5 at 100, 62.5 at 400; behind some planner at 174 steps).
     "mh_mirror_tu500": Variant("cpu_mirror", ("target_update_period=500",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
