@@ -15,7 +15,9 @@ a PER batch, the three forward passes of the loss, the gradient step
 (forward, backward, Adam) and the rest of the block (priority update, target
 copy, dispatch). The gradient step's FLOP count comes from XLA's cost
 analysis; beside its FLOP/s stands the dense-matmul FLOP/s measured in the
-same run. `--scan` adds the env steps/s of one whole chunk run as the host
+same run. A config with mirrored replay (`replay.mirror`, e.g. `cpu_mirror`) gets each
+row twice, with the mirrors on and off, so their cost is a ratio measured in
+one run. `--scan` adds the env steps/s of one whole chunk run as the host
 loop over blocks and as one lax.scan (`make_train(scan=...)`): the learner
 uses the scan on accelerators, the loop on the CPU.
 
@@ -176,30 +178,34 @@ def print_tables(base, maps, torsos: list[str], device_counts: list[int], blocks
           f"1 update per {base.schedule.env_steps_per_update} env steps, n-step {base.replay.n_step}; "
           f"{bytes_per_transition(base, make_env(base.env, maps))} bytes per stored transition; "
           f"{jax.device_count()} {jax.devices()[0].platform} device(s); XLA_FLAGS={os.environ.get('XLA_FLAGS', '')!r}")
-    header = (f"{'torso':8} {'devices':>7} {'env-only steps/s':>17} {'acting steps/s':>15} {'training steps/s':>17} "
+    header = (f"{'torso':8} {'devices':>7} {'mirror':>6} {'env-only steps/s':>17} {'acting steps/s':>15} {'training steps/s':>17} "
               f"{'updates/s':>10} {'compile s':>10}" + (f" {'chunk: loop':>12} {'scan':>7}" if scan else ""))
     print(header + "\n" + "-" * len(header))
     rows = []
+    # A config with mirrored replay is timed without the mirrors too: their cost, measured under the same load.
+    mirrors = [True, False] if base.replay.mirror else [False]
     for torso in torsos:
         for devices in device_counts:
-            config = apply_overrides(base, [f"torso={torso}", f"schedule.devices={devices}"])
-            rates, fns, state = bench(config, maps, blocks, scan)
-            chunks = f" {rates['loop_chunk_steps_per_s']:12.0f} {rates['scan_chunk_steps_per_s']:7.0f}" if scan else ""
-            print(f"{torso:8} {devices:7d} {env_rate:17.0f} {rates['act_steps_per_s']:15.0f} "
-                  f"{rates['train_steps_per_s']:17.0f} {rates['updates_per_s']:10.1f} {rates['compile_s']:10.0f}"
-                  + chunks, flush=True)
-            row = dict(torso=torso, devices=devices, env_only_steps_per_s=env_rate, **rates)
-            if parts and devices == 1:
-                row |= breakdown(config, fns, state, rates, env_rate)
-            rows.append(row)
+            for mirror in mirrors:
+                config = apply_overrides(base, [f"torso={torso}", f"schedule.devices={devices}",
+                                                f"replay.mirror={str(mirror).lower()}"])
+                rates, fns, state = bench(config, maps, blocks, scan)
+                chunks = f" {rates['loop_chunk_steps_per_s']:12.0f} {rates['scan_chunk_steps_per_s']:7.0f}" if scan else ""
+                print(f"{torso:8} {devices:7d} {'on' if mirror else 'off':>6} {env_rate:17.0f} "
+                      f"{rates['act_steps_per_s']:15.0f} {rates['train_steps_per_s']:17.0f} {rates['updates_per_s']:10.1f} "
+                      f"{rates['compile_s']:10.0f}" + chunks, flush=True)
+                row = dict(torso=torso, devices=devices, mirror=mirror, env_only_steps_per_s=env_rate, **rates)
+                if parts and devices == 1:
+                    row |= breakdown(config, fns, state, rates, env_rate)
+                rows.append(row)
     if parts:
         names = ["update_ms", "acting_ms", "env_ms", "sample_ms", "forward_ms", "backward_ms", "adam_ms", "rest_ms"]
         print(f"\nms per gradient update (acting: the update's share of iterations; env: its part of acting; "
               f"backward: gradient step - forward - Adam); matmul {matmul / 1e9:.1f} GFLOP/s")
-        header = f"{'torso':8} {'devices':>7} " + " ".join(f"{n[:-3]:>9}" for n in names) + f" {'GFLOP':>6} {'GFLOP/s':>8} {'of matmul':>9}"
+        header = f"{'torso':8} {'devices':>7} {'mirror':>6} " + " ".join(f"{n[:-3]:>9}" for n in names) + f" {'GFLOP':>6} {'GFLOP/s':>8} {'of matmul':>9}"
         print(header + "\n" + "-" * len(header))
         for row in (row for row in rows if "update_ms" in row):
-            print(f"{row['torso']:8} {row['devices']:7d} " + " ".join(f"{row[n]:9.1f}" for n in names)
+            print(f"{row['torso']:8} {row['devices']:7d} {'on' if row['mirror'] else 'off':>6} " + " ".join(f"{row[n]:9.1f}" for n in names)
                   + f" {row['gflops_per_update']:6.2f} {row['gflop_per_s']:8.1f} {row['gflop_per_s'] * 1e9 / matmul:9.0%}")
     return rows
 
@@ -217,9 +223,9 @@ def compare_cpu_settings(argv: list[str]) -> None:
             print(out.stderr[-2000:])
             continue
         summary += [dict(setting=name, **row) for row in json.loads(out.stdout.split("@@json")[1])]
-    print(f"\n{'setting':32} {'torso':8} {'updates/s':>10} {'training steps/s':>17} {'acting steps/s':>15}")
+    print(f"\n{'setting':32} {'torso':8} {'mirror':>6} {'updates/s':>10} {'training steps/s':>17} {'acting steps/s':>15}")
     for row in summary:
-        print(f"{row['setting']:32} {row['torso']:8} {row['updates_per_s']:10.1f} {row['train_steps_per_s']:17.0f} "
+        print(f"{row['setting']:32} {row['torso']:8} {'on' if row['mirror'] else 'off':>6} {row['updates_per_s']:10.1f} {row['train_steps_per_s']:17.0f} "
               f"{row['act_steps_per_s']:15.0f}")
 
 

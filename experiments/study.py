@@ -194,6 +194,11 @@ VARIANTS: dict[str, Variant] = {
     # Round 29, seed 0: the highest validation of any run at 600k, but the final policy is below cpu_mirror's mean
     # over every range of steps (30.3 after 50 steps, 48.5 at 100, 62.5 at 400; behind some planner at 174 steps).
     "mh_mirror_tu500": Variant("cpu_mirror", ("target_update_period=500",)),
+    # cpu_mirror with twice the replay capacity (320k transitions, 44% of the run instead of 22%) at the same replay
+    # ratio: with n-step returns a larger buffer helped Rainbow (Fedus et al. 2020, "Revisiting fundamentals of
+    # experience replay"), and no round had varied the capacity. Round 30, seed 0: behind some planner at 88 steps, as
+    # cpu_mirror's mean; level with that mean over 40-66 and 250-361, 0.1 ahead at 362-400, 0.2-0.4 behind at 67-249.
+    "mh_mirror_buf320": Variant("cpu_mirror", ("buffer_size=320000",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
