@@ -196,8 +196,8 @@ VARIANTS: dict[str, Variant] = {
     "mh_mirror_tu500": Variant("cpu_mirror", ("target_update_period=500",)),
     # cpu_mirror with twice the replay capacity (320k transitions, 44% of the run instead of 22%) at the same replay
     # ratio: with n-step returns a larger buffer helped Rainbow (Fedus et al. 2020, "Revisiting fundamentals of
-    # experience replay"), and no round had varied the capacity. Round 30, seed 0: behind some planner at 88 steps, as
-    # cpu_mirror's mean; level with that mean over 40-66 and 250-361, 0.1 ahead at 362-400, 0.2-0.4 behind at 67-249.
+    # experience replay"), and no round had varied the capacity. Round 30, two seeds: behind some planner at 71 steps
+    # (cpu_mirror's mean: 88), within 0.15 of cpu_mirror's mean everywhere and 0.1 ahead at 362-400.
     "mh_mirror_buf320": Variant("cpu_mirror", ("buffer_size=320000",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
