@@ -197,8 +197,15 @@ VARIANTS: dict[str, Variant] = {
     # cpu_mirror with twice the replay capacity (320k transitions, 44% of the run instead of 22%) at the same replay
     # ratio: with n-step returns a larger buffer helped Rainbow (Fedus et al. 2020, "Revisiting fundamentals of
     # experience replay"), and no round had varied the capacity. Round 30, two seeds: behind some planner at 71 steps
-    # (cpu_mirror's mean: 88), within 0.15 of cpu_mirror's mean everywhere and 0.1 ahead at 362-400.
+    # (cpu_mirror's mean: 88), within 0.15 of cpu_mirror's mean everywhere and 0.1 ahead at 362-400. The third seed
+    # ended below all four cpu_mirror seeds from step 250 on: three seeds are behind at 137 steps, below cpu_mirror's
+    # mean over every range of steps.
     "mh_mirror_buf320": Variant("cpu_mirror", ("buffer_size=320000",)),
+    # cpu_mirror validated and saved as a longer moving average of its parameters (policy_ema 0.9999, mean age 10k
+    # updates = 160k env steps, instead of 5k): training never reads the average, so the runs train as cpu_mirror's,
+    # and after 50 steps a run's validation still moves by 0.1-0.9 between neighbouring evaluations from 400k env
+    # steps on (round 30), and cpu_mirror's four seeds' final policies by up to 1.0. Round 31.
+    "mh_mirror_ema10k": Variant("cpu_mirror", ("policy_ema=0.9999",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
     "value_h10": Variant("cpu_value", ("entropy_divisor=10",)),  # more entropy reward (the paper's h = 10 row)
