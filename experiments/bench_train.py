@@ -1,14 +1,17 @@
 """Throughput of the whole training loop (act + env + store + PER + learn): where the time goes, on 1 and all devices.
 
     python -m experiments.bench_train --config cpu_value --torsos shallow     # devices 1 and all cores
-    python -m experiments.bench_train --devices 1 2 --blocks 40 --set num_envs=64
+    python -m experiments.bench_train --devices 1 2 --blocks 10 --set num_envs=64
     python -m experiments.bench_train --cpu-settings --config cpu_value --torsos shallow
 
 For each torso and device count it builds `make_train` on the training maps
-(`schedule.devices`: data parallel, `agents.learner`), compiles, then times
-`--blocks` learning blocks and `--blocks` acting-only blocks: env steps/s and
-gradient updates/s, one row per device count, in one process (the ratios are
-measured under the same load). The second table (one device) splits one
+(`schedule.devices`: data parallel, `agents.learner`) and compiles; then, in
+each of `--rounds` rounds, every row in turn times `--blocks` acting-only
+blocks and `--blocks` learning blocks: env steps/s and gradient updates/s
+(medians over the rounds), one row per device count, in one process. The
+rows taking turns puts a drift in the machine's speed into every row alike
+rather than into their ratios (timed one after the other, two identical
+acting rows once differed by 1.36x). The second table (one device) splits one
 update's time into its parts, each jitted and timed alone: an iteration of acting (network,
 env step, store), the env step alone (random actions, no network), sampling
 a PER batch, the three forward passes of the loss, the gradient step
@@ -33,6 +36,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -95,44 +99,58 @@ def time_blocks(fn, state, n: int):
     return state, time.perf_counter() - t0
 
 
+def interleaved_seconds(runs: list[tuple[object, object]], blocks: int, rounds: int, clock=time.perf_counter):
+    """Seconds per block of each run's `act_block` and `train_block`, its rounds taking turns with the others'.
+
+    `runs`: (TrainFns, state) pairs, compiled. Each of `rounds` rounds times `blocks` act blocks, then `blocks` train
+    blocks, of every run in turn; a run's figure is the median over rounds. A drift in the machine's speed (another
+    process, the clock) then falls on every run alike, where timing one run after the other would put it into their
+    ratio. Returns (the runs' last states, [(act seconds, train seconds) per block for each run]).
+    """
+    states = [state for _, state in runs]
+    times = [([], []) for _ in runs]
+    for _ in range(rounds):
+        for i, (fns, _) in enumerate(runs):
+            for fn, out in ((fns.act_block, times[i][0]), (fns.train_block, times[i][1])):
+                t0 = clock()
+                for _ in range(blocks):
+                    states[i], _ = fn(states[i])
+                jax.block_until_ready(states[i])
+                out.append((clock() - t0) / blocks)
+    return states, [(statistics.median(act), statistics.median(train)) for act, train in times]
+
+
 def matmul_flops_per_s(n: int = 1024) -> float:
     """Measured float32 dense-matmul FLOP/s (2 n^3 per product) on the default device."""
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
     return 2 * n**3 / seconds_per_call(jax.jit(lambda x: x @ x), a, n=10)
 
 
-def bench(config, maps, blocks: int, scan: bool = False) -> tuple[dict[str, float], object, object]:
-    """The rates of the whole loop: (rates, TrainFns, a state with a filled replay).
-
-    `scan`: also the env steps/s of whole chunks run as one lax.scan (`make_train(scan=True)`) and as the
-    host loop over blocks.
-    """
-    env = make_env(config.env, maps)
-    fns = make_train(config, env, scan=False)
+def prepare(config, maps):
+    """`make_train`'s functions for `config` on `maps`, compiled, and a state that has acted and learned once:
+    (TrainFns, state, compile seconds)."""
+    fns = make_train(config, make_env(config.env, maps), scan=False)
     state = fns.init(jax.random.PRNGKey(0))
     t0 = time.perf_counter()
     state, _ = fns.act_block(state)
     state, _ = fns.train_block(state)
     jax.block_until_ready(state)
-    compile_s = time.perf_counter() - t0
+    return fns, state, time.perf_counter() - t0
+
+
+def rates_of(config, act_s: float, train_s: float) -> dict[str, float]:
+    """Env steps/s and updates/s from the seconds per acting block and per learning block."""
     steps_per_block = config.schedule.num_envs * config.schedule.iterations_per_update
-    state, act_s = time_blocks(fns.act_block, state, blocks)
-    state, train_s = time_blocks(fns.train_block, state, blocks)
-    if scan:
-        chunk_steps = config.schedule.env_steps_per_chunk
-        state, loop_s = time_blocks(fns.chunk, state, 1)
-        state, scan_s = time_blocks(make_train(config, env, scan=True).chunk, state, 1)
-        scan_rates = dict(loop_chunk_steps_per_s=chunk_steps / loop_s, scan_chunk_steps_per_s=chunk_steps / scan_s)
-    else:
-        scan_rates = {}
-    rates = dict(
-        compile_s=compile_s,
-        act_steps_per_s=blocks * steps_per_block / act_s,
-        train_steps_per_s=blocks * steps_per_block / train_s,
-        updates_per_s=blocks * config.schedule.updates_per_iteration / train_s,
-        **scan_rates,
-    )
-    return rates, fns, state
+    return dict(act_steps_per_s=steps_per_block / act_s, train_steps_per_s=steps_per_block / train_s,
+                updates_per_s=config.schedule.updates_per_iteration / train_s)
+
+
+def chunk_rates(config, maps, fns, state) -> dict[str, float]:
+    """Env steps/s of one whole chunk run as the host loop over blocks and as one lax.scan (`make_train(scan=True)`)."""
+    chunk_steps = config.schedule.env_steps_per_chunk
+    state, loop_s = time_blocks(fns.chunk, state, 1)
+    _, scan_s = time_blocks(make_train(config, make_env(config.env, maps), scan=True).chunk, state, 1)
+    return dict(loop_chunk_steps_per_s=chunk_steps / loop_s, scan_chunk_steps_per_s=chunk_steps / scan_s)
 
 
 def breakdown(config, fns, state, rates: dict[str, float], env_rate: float) -> dict[str, float]:
@@ -169,7 +187,7 @@ def breakdown(config, fns, state, rates: dict[str, float], env_rate: float) -> d
     )
 
 
-def print_tables(base, maps, torsos: list[str], device_counts: list[int], blocks: int, parts: bool,
+def print_tables(base, maps, torsos: list[str], device_counts: list[int], blocks: int, rounds: int, parts: bool,
                  scan: bool = False) -> list[dict]:
     num_envs = base.schedule.num_envs
     env_rate = env_only_rate(base.env.params(), maps, num_envs)
@@ -181,23 +199,27 @@ def print_tables(base, maps, torsos: list[str], device_counts: list[int], blocks
     header = (f"{'torso':8} {'devices':>7} {'mirror':>6} {'env-only steps/s':>17} {'acting steps/s':>15} {'training steps/s':>17} "
               f"{'updates/s':>10} {'compile s':>10}" + (f" {'chunk: loop':>12} {'scan':>7}" if scan else ""))
     print(header + "\n" + "-" * len(header))
-    rows = []
     # A config with mirrored replay is timed without the mirrors too: their cost, measured under the same load.
     mirrors = [True, False] if base.replay.mirror else [False]
-    for torso in torsos:
-        for devices in device_counts:
-            for mirror in mirrors:
-                config = apply_overrides(base, [f"torso={torso}", f"schedule.devices={devices}",
-                                                f"replay.mirror={str(mirror).lower()}"])
-                rates, fns, state = bench(config, maps, blocks, scan)
-                chunks = f" {rates['loop_chunk_steps_per_s']:12.0f} {rates['scan_chunk_steps_per_s']:7.0f}" if scan else ""
-                print(f"{torso:8} {devices:7d} {'on' if mirror else 'off':>6} {env_rate:17.0f} "
-                      f"{rates['act_steps_per_s']:15.0f} {rates['train_steps_per_s']:17.0f} {rates['updates_per_s']:10.1f} "
-                      f"{rates['compile_s']:10.0f}" + chunks, flush=True)
-                row = dict(torso=torso, devices=devices, mirror=mirror, env_only_steps_per_s=env_rate, **rates)
-                if parts and devices == 1:
-                    row |= breakdown(config, fns, state, rates, env_rate)
-                rows.append(row)
+    configs = [apply_overrides(base, [f"torso={torso}", f"schedule.devices={devices}",
+                                      f"replay.mirror={str(mirror).lower()}"])
+               for torso in torsos for devices in device_counts for mirror in mirrors]
+    prepared = [prepare(config, maps) for config in configs]
+    states, seconds = interleaved_seconds([(fns, state) for fns, state, _ in prepared], blocks, rounds)
+    rows = []
+    for config, (fns, _, compile_s), state, (act_s, train_s) in zip(configs, prepared, states, seconds):
+        rates = dict(compile_s=compile_s, **rates_of(config, act_s, train_s))
+        if scan:
+            rates |= chunk_rates(config, maps, fns, state)
+        torso, devices, mirror = config.network.torso, config.schedule.devices, config.replay.mirror
+        chunks = f" {rates['loop_chunk_steps_per_s']:12.0f} {rates['scan_chunk_steps_per_s']:7.0f}" if scan else ""
+        print(f"{torso:8} {devices:7d} {'on' if mirror else 'off':>6} {env_rate:17.0f} "
+              f"{rates['act_steps_per_s']:15.0f} {rates['train_steps_per_s']:17.0f} {rates['updates_per_s']:10.1f} "
+              f"{rates['compile_s']:10.0f}" + chunks, flush=True)
+        row = dict(torso=torso, devices=devices, mirror=mirror, env_only_steps_per_s=env_rate, **rates)
+        if parts and devices == 1:
+            row |= breakdown(config, fns, state, rates, env_rate)
+        rows.append(row)
     if parts:
         names = ["update_ms", "acting_ms", "env_ms", "sample_ms", "forward_ms", "backward_ms", "adam_ms", "rest_ms"]
         print(f"\nms per gradient update (acting: the update's share of iterations; env: its part of acting; "
@@ -233,7 +255,8 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", default="cpu")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument("--blocks", type=int, default=20, help="timed blocks per measurement")
+    parser.add_argument("--blocks", type=int, default=5, help="timed blocks per round and measurement")
+    parser.add_argument("--rounds", type=int, default=4, help="rounds of every row's blocks in turn (medians)")
     parser.add_argument("--torsos", nargs="+", default=["shallow", "deep"])
     parser.add_argument("--devices", type=int, nargs="+", help=f"device counts to compare (default: 1 and {CORES})")
     parser.add_argument("--no-breakdown", action="store_true", help="only the first table")
@@ -254,7 +277,7 @@ def main(argv: list[str] | None = None) -> None:
     base = apply_overrides(base, [f"buffer_size={min(base.replay.buffer_size, 64 * num_envs * 8)}",
                                   f"learning_starts={base.replay.batch_size}"])
     maps, _ = training_maps(base)
-    rows = print_tables(base, maps, args.torsos, device_counts, args.blocks, parts=not args.no_breakdown,
+    rows = print_tables(base, maps, args.torsos, device_counts, args.blocks, args.rounds, parts=not args.no_breakdown,
                         scan=args.scan)
     if args.json:
         print("@@json" + json.dumps(rows))
