@@ -204,7 +204,9 @@ VARIANTS: dict[str, Variant] = {
     # cpu_mirror validated and saved as a longer moving average of its parameters (policy_ema 0.9999, mean age 10k
     # updates = 160k env steps, instead of 5k): training never reads the average, so the runs train as cpu_mirror's,
     # and after 50 steps a run's validation still moves by 0.1-0.9 between neighbouring evaluations from 400k env
-    # steps on (round 30), and cpu_mirror's four seeds' final policies by up to 1.0. Round 31.
+    # steps on (round 30), and cpu_mirror's four seeds' final policies by up to 1.0. The average starts from the
+    # initial parameters with no bias correction, so 1.2% of their weight is left after 44k updates (0.9998: 0.01%).
+    # Round 31.
     "mh_mirror_ema10k": Variant("cpu_mirror", ("policy_ema=0.9999",)),
     # The paper's claims (Table 1, Figures 15 and 19, eq. 30-31) as one change to cpu_value:
     "value_no_entropy": Variant("cpu_value", ("entropy_divisor=inf",)),  # no entropy reward (h -> inf)
